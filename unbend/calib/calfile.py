@@ -1,0 +1,284 @@
+"""Calibration files, format ``unbend-calibration/1`` (JSON).
+
+Shape (extra keys are allowed and kept)::
+
+    {
+      "format": "unbend-calibration/1",
+      "image_size": [W, H],
+      "forward": {"centre": [xc, yc], "radial": [K1, ...],
+                  "tangential": [P1, P2, ...], "gain": {"kind": "none"}},
+      "inverse": {"centre": [xc, yc], "radial": [k1, ...],
+                  "tangential": [p1, p2, ...], "gain": {"kind": "none"},
+                  "domain": {"framing": "same", "scale": 1.0}},
+      "fit": { ... statistics, free form ... }
+    }
+
+Pixel units throughout (r in pixels, pixel centres at integer coordinates,
+(0, 0) the centre of the top-left pixel).  ``tangential`` is ``[]`` or has at
+least two values.  Gain kinds and parameters: ``none``; ``conic`` {b, alpha};
+``zero-order`` {a, b, alpha}; ``first-order`` {a, b, c, alpha}; ``sine``
+{a, b, alpha}; alpha in radians.  ``inverse`` may be omitted: it is then
+fitted (R3P2, ``same`` framing) when first needed.
+
+Loading validates every field; any problem is a :class:`CalibrationError`
+whose message names the file and the field.  Saving writes a temporary file
+in the destination directory and renames it, so a file is never half-written.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .._validate import finite_float, image_size as _image_size
+from ..errors import CalibrationError
+from .model import GAIN_PARAMS, BrownModel, Gain
+
+__all__ = ["FORMAT", "Calibration", "load_calibration", "save_calibration", "calibration_from_dict"]
+
+FORMAT = "unbend-calibration/1"
+MAX_FILE_BYTES = 16 * 1024 * 1024
+MAX_TERMS = 9
+
+
+@dataclass
+class Calibration:
+    """A validated calibration: the forward model, its inverse, and how it was fitted.
+
+    ``image_size`` is ``(W, H)``.  ``inverse`` maps undistorted -> distorted
+    and is valid on ``domain`` (``{"framing": ..., "scale": ...}``).  Use
+    :meth:`inverse_for` to get an inverse for another framing: it refits
+    (linear, fast) rather than extrapolating.
+    """
+
+    image_size: tuple[int, int]
+    forward: BrownModel
+    inverse: BrownModel | None = None
+    domain: dict = field(default_factory=lambda: {"framing": "same", "scale": 1.0})
+    fit: dict = field(default_factory=dict)
+    source: str | None = None
+    extra: dict = field(default_factory=dict)
+    _inverse_cache: dict = field(default_factory=dict, repr=False, compare=False)
+    _lock: Any = field(default_factory=threading.Lock, repr=False, compare=False)
+
+    def inverse_for(self, framing: str = "same", spec: str | None = None):
+        """``(inverse_model, domain)`` valid for ``framing``.
+
+        Returns the stored inverse when its domain matches; otherwise fits one
+        for that framing (same shape as the stored inverse, R3P2 if none) and
+        caches it on this object.
+        """
+        from .inverse import fit_inverse
+
+        if spec is None and self.inverse is not None and self.domain.get("framing") == framing:
+            return self.inverse, dict(self.domain)
+        if spec is None:
+            spec = _spec_name(self.inverse) if self.inverse is not None else "R3P2"
+        key = (framing, spec)
+        with self._lock:
+            hit = self._inverse_cache.get(key)
+            if hit is None:
+                gain = self.inverse.gain.kind if self.inverse is not None else None
+                fitted = fit_inverse(self.forward, self.image_size, framing, spec=spec, gain=gain)
+                hit = (fitted.model, fitted.domain)
+                self._inverse_cache[key] = hit
+        return hit
+
+    def to_dict(self) -> dict:
+        out: dict = dict(self.extra)
+        out["format"] = FORMAT
+        out["image_size"] = [int(self.image_size[0]), int(self.image_size[1])]
+        out["forward"] = self.forward.to_dict()
+        if self.inverse is not None:
+            inv = self.inverse.to_dict()
+            inv["domain"] = {"framing": self.domain.get("framing", "same"),
+                             "scale": float(self.domain.get("scale", 1.0))}
+            out["inverse"] = inv
+        out["fit"] = _jsonable(self.fit)
+        return out
+
+
+def _spec_name(model: BrownModel) -> str:
+    n = max(len(model.radial), 1)
+    m = len(model.tangential)
+    return "R" + (str(n) if n != 1 else "") + (f"P{m}" if m else "")
+
+
+def _jsonable(obj):
+    """Make ``fit`` statistics JSON-safe (non-finite floats become None)."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, bool) or obj is None or isinstance(obj, str):
+        return obj
+    if isinstance(obj, int):
+        return obj
+    try:
+        f = float(obj)
+    except (TypeError, ValueError):
+        return str(obj)
+    if float(f).is_integer() and hasattr(obj, "dtype") and obj.dtype.kind in "iu":
+        return int(f)
+    return f if math.isfinite(f) else None
+
+
+# --------------------------------------------------------------- validation
+class _Ctx:
+    def __init__(self, source: str | None):
+        self.source = source or "<calibration>"
+
+    def err(self, where: str, expected: str, got: Any) -> CalibrationError:
+        text = repr(got)
+        if len(text) > 80:
+            text = text[:77] + "..."
+        return CalibrationError(f"{self.source}: {where}: expected {expected}, got {text}")
+
+    def number(self, value, where) -> float:
+        try:
+            return finite_float(value, where, CalibrationError)
+        except CalibrationError:
+            raise self.err(where, "a finite number", value) from None
+
+    def obj(self, value, where) -> dict:
+        if not isinstance(value, dict):
+            raise self.err(where, "an object", value)
+        return value
+
+    def numbers(self, value, where, length=None, min_length=0, max_length=None) -> list[float]:
+        if not isinstance(value, list):
+            raise self.err(where, "a list of numbers", value)
+        if length is not None and len(value) != length:
+            raise self.err(where, f"a list of {length} numbers", value)
+        if len(value) < min_length:
+            raise self.err(where, f"at least {min_length} numbers", value)
+        if max_length is not None and len(value) > max_length:
+            raise self.err(where, f"at most {max_length} numbers", value)
+        return [self.number(v, f"{where}[{i}]") for i, v in enumerate(value)]
+
+
+def _model(ctx: _Ctx, d: Any, where: str) -> BrownModel:
+    d = ctx.obj(d, where)
+    for key in ("centre", "radial", "tangential", "gain"):
+        if key not in d:
+            raise CalibrationError(f"{ctx.source}: {where}.{key}: missing")
+    centre = ctx.numbers(d["centre"], f"{where}.centre", length=2)
+    radial = ctx.numbers(d["radial"], f"{where}.radial", max_length=MAX_TERMS)
+    tang = ctx.numbers(d["tangential"], f"{where}.tangential", max_length=MAX_TERMS)
+    if len(tang) == 1:
+        raise ctx.err(f"{where}.tangential", "[] or at least two values [P1, P2, ...]", d["tangential"])
+    g = ctx.obj(d["gain"], f"{where}.gain")
+    kind = g.get("kind")
+    if kind not in GAIN_PARAMS:
+        raise ctx.err(f"{where}.gain.kind", "one of " + ", ".join(GAIN_PARAMS), kind)
+    params = {}
+    for name in GAIN_PARAMS[kind]:
+        if name not in g:
+            raise CalibrationError(f"{ctx.source}: {where}.gain.{name}: missing (gain kind {kind!r})")
+        params[name] = ctx.number(g[name], f"{where}.gain.{name}")
+    return BrownModel(tuple(centre), tuple(radial), tuple(tang), Gain(kind, params))
+
+
+def calibration_from_dict(d: Any, source: str | None = None) -> Calibration:
+    """Validate a decoded calibration document and build a :class:`Calibration`."""
+    ctx = _Ctx(source)
+    d = ctx.obj(d, "document")
+    fmt = d.get("format")
+    if fmt != FORMAT:
+        raise ctx.err("format", repr(FORMAT), fmt)
+    if "image_size" not in d:
+        raise CalibrationError(f"{ctx.source}: image_size: missing")
+    try:
+        size = _image_size(d["image_size"], "image_size", CalibrationError)
+    except CalibrationError:
+        raise ctx.err("image_size", "[W, H] with two positive integers (at most 65536)",
+                      d["image_size"]) from None
+    if "forward" not in d:
+        raise CalibrationError(f"{ctx.source}: forward: missing")
+    forward = _model(ctx, d["forward"], "forward")
+    inverse = None
+    domain = {"framing": "same", "scale": 1.0}
+    if "inverse" in d and d["inverse"] is not None:
+        inverse = _model(ctx, d["inverse"], "inverse")
+        inv = d["inverse"]
+        if "domain" in inv:
+            dom = ctx.obj(inv["domain"], "inverse.domain")
+            framing = dom.get("framing")
+            if framing not in ("same", "fit", "fill", "custom"):
+                raise ctx.err("inverse.domain.framing", "one of 'same', 'fit', 'fill', 'custom'", framing)
+            if "scale" not in dom:
+                raise CalibrationError(f"{ctx.source}: inverse.domain.scale: missing")
+            scale = ctx.number(dom["scale"], "inverse.domain.scale")
+            if not 1e-3 <= scale <= 1e3:
+                raise ctx.err("inverse.domain.scale", "a scale between 1e-3 and 1e3", dom["scale"])
+            domain = {"framing": framing, "scale": scale}
+    fit = d.get("fit", {})
+    if not isinstance(fit, dict):
+        raise ctx.err("fit", "an object", fit)
+    extra = {k: v for k, v in d.items() if k not in ("format", "image_size", "forward", "inverse", "fit")}
+    return Calibration(size, forward, inverse, domain, fit, source, extra)
+
+
+def load_calibration(path) -> Calibration:
+    """Read and validate a calibration file (``unbend-calibration/1``).
+
+    Raises :class:`CalibrationError` naming the file and the field for any
+    problem: unreadable, not JSON, too large, a missing key, a wrong length,
+    a non-finite or non-numeric value, an unknown gain kind.
+    """
+    p = Path(path)
+    src = str(path)
+    try:
+        st = p.stat()
+    except OSError as e:
+        raise CalibrationError(f"{src}: cannot read: {e.strerror or e}") from None
+    if not p.is_file():
+        raise CalibrationError(f"{src}: not a file")
+    if st.st_size > MAX_FILE_BYTES:
+        raise CalibrationError(f"{src}: file is {st.st_size} bytes; a calibration is at most {MAX_FILE_BYTES}")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise CalibrationError(f"{src}: cannot read: {e}") from None
+    try:
+        doc = json.loads(text, parse_constant=_reject_constant)
+    except CalibrationError as e:
+        raise CalibrationError(f"{src}: {e}") from None
+    except (ValueError, RecursionError) as e:
+        raise CalibrationError(f"{src}: not valid JSON: {e}") from None
+    return calibration_from_dict(doc, src)
+
+
+def _reject_constant(name):
+    raise CalibrationError(f"non-standard JSON constant {name} (NaN and Infinity are not allowed)")
+
+
+def save_calibration(cal: Calibration, path) -> None:
+    """Write ``cal`` to ``path`` atomically (temporary file + rename)."""
+    doc = cal.to_dict()
+    calibration_from_dict(json.loads(json.dumps(doc)), str(path))  # never write what we cannot read
+    atomic_write_text(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
+
+
+def atomic_write_text(path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file in the same directory."""
+    p = Path(path)
+    directory = p.parent if str(p.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise

@@ -1,0 +1,331 @@
+"""Framing and the closed-form inverse model (thesis ch. 5, improved).
+
+Pixel convention: pixel centres at integer coordinates, (0, 0) is the centre
+of the top-left pixel (as OpenCV).
+
+Framing
+-------
+Output pixel ``q`` shows the undistorted position ``p = c + (q - c) / s``
+where ``c`` is the forward model's distortion centre and ``s`` the framing
+scale (see :func:`framing_scale`):
+
+* ``same``: ``s = 1``: output pixel (u, v) is the undistorted position (u, v);
+* ``fit``: the largest ``s`` for which the whole source frame is visible;
+* ``fill``: the smallest ``s`` for which no output pixel falls outside the
+  source frame.
+
+Inverse fitting
+---------------
+For a fixed centre (and fixed gain and higher tangential terms) the inverse
+model ``p -> x_d`` is *linear* in ``K1..Kn, P1, P2``, so it is fitted by
+linear least squares -- not iteratively as in the thesis -- against the exact
+(Newton) inverse of the forward model on a dense grid over the output frame
+of the framing it will serve, plus any calibration points inside that
+domain.  Gain parameters and ``P3...`` enter nonlinearly and are found by
+variable projection (an outer ``scipy.optimize.least_squares`` over those few
+parameters around the inner linear solve).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .._validate import fail, one_of
+from ..errors import CalibrationError, ConvergenceError
+from .model import BrownModel, Gain, ModelSpec, parse_model_name
+from .reference import invert, output_positions
+
+__all__ = [
+    "FRAMINGS",
+    "framing_scale",
+    "fit_inverse",
+    "InverseFit",
+    "refine_newton",
+    "mapping_error",
+    "fold_check",
+]
+
+FRAMINGS = ("same", "fit", "fill")
+
+
+def _edge_points(size, n_per_side: int | None = None):
+    """Points along the border of a ``W x H`` frame (pixel centres)."""
+    w, h = int(size[0]), int(size[1])
+    nx = n_per_side or min(w, 2048)
+    ny = n_per_side or min(h, 2048)
+    xs = np.linspace(0.0, w - 1.0, max(nx, 2))
+    ys = np.linspace(0.0, h - 1.0, max(ny, 2))
+    px = np.concatenate([xs, xs, np.zeros_like(ys), np.full_like(ys, w - 1.0)])
+    py = np.concatenate([np.zeros_like(xs), np.full_like(xs, h - 1.0), ys, ys])
+    return px, py
+
+
+def framing_scale(forward: BrownModel, size, framing: str = "same") -> float:
+    """The framing scale ``s`` (module docstring) for ``framing``.
+
+    ``fit`` is closed form: the undistorted image of the source border must
+    fit inside the output frame.  ``fill`` bisects on ``s`` until every
+    border pixel of the output maps inside the source frame (exact Newton
+    inverse), to 1e-9 relative.
+    """
+    one_of(framing, FRAMINGS, "framing")
+    if framing == "same":
+        return 1.0
+    w, h = int(size[0]), int(size[1])
+    cx, cy = forward.centre
+    if framing == "fit":
+        bx, by = _edge_points(size)
+        ux, uy = forward.apply(bx, by)
+        dx, dy = ux - cx, uy - cy
+        lim = []
+        for d, lo, hi in ((dx, -cx, w - 1.0 - cx), (dy, -cy, h - 1.0 - cy)):
+            pos, neg = d > 1e-9, d < -1e-9
+            if pos.any():
+                lim.append(np.min(hi / d[pos]))
+            if neg.any():
+                lim.append(np.min(lo / d[neg]))
+        s = float(min(lim)) if lim else 1.0
+        if not np.isfinite(s) or s <= 0:
+            raise CalibrationError("framing 'fit': the distortion centre lies outside the frame")
+        return s
+    # fill
+    qx, qy = _edge_points(size, None)
+
+    def inside(s: float) -> bool:
+        px = cx + (qx - cx) / s
+        py = cy + (qy - cy) / s
+        res = invert(forward, px, py)
+        if res.n_failed:
+            return False
+        return bool(np.all((res.x >= 0) & (res.x <= w - 1) & (res.y >= 0) & (res.y <= h - 1)))
+
+    lo = framing_scale(forward, size, "fit") * 0.5
+    hi = 1.0
+    grow = 0
+    while not inside(hi):
+        lo, hi = hi, hi * 1.5
+        grow += 1
+        if grow > 40:
+            raise CalibrationError("framing 'fill': no magnification keeps the output inside the source")
+    while inside(lo) and lo > 1e-6:
+        hi, lo = lo, lo * 0.5
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if inside(mid):
+            hi = mid
+        else:
+            lo = mid
+        if hi - lo <= 1e-9 * hi:
+            break
+    return float(hi)
+
+
+def refine_newton(forward: BrownModel, px, py, x, y, steps: int):
+    """``steps`` Newton steps on ``forward(x) = p`` from ``(x, y)``, float64.
+
+    The float64 mirror of the kernel's refinement: each step evaluates the
+    forward model and its analytic Jacobian at the current estimate and
+    solves the 2x2 system.  No damping (the closed form starts close).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    for _ in range(int(steps)):
+        fx, fy, J = forward.apply_with_jacobian(x, y)
+        ex, ey = fx - px, fy - py
+        a, b, c, d = J[..., 0, 0], J[..., 0, 1], J[..., 1, 0], J[..., 1, 1]
+        det = a * d - b * c
+        x = x - (d * ex - b * ey) / det
+        y = y - (-c * ex + a * ey) / det
+    return x, y
+
+
+@dataclass
+class InverseFit:
+    """A fitted inverse model and where it is valid.
+
+    ``model``: the inverse :class:`BrownModel` (undistorted -> distorted);
+    ``domain``: ``{"framing": ..., "scale": ...}``; ``stats``: the fit's
+    residuals on its grid (RMS and max, pixels) and the sample counts.
+    """
+
+    model: BrownModel
+    domain: dict
+    stats: dict = field(default_factory=dict)
+
+
+def _design(xi, yi, n_radial: int, gain: Gain, hi_tang: np.ndarray):
+    """Columns of the linear inverse model in normalised coordinates.
+
+    Rows: the x equations then the y equations.  Columns:
+    ``K1..Kn`` (times the gain), then ``P1, P2`` (times ``1 + P3 r^2 ...``).
+    """
+    r2 = xi * xi + yi * yi
+    cols_x, cols_y = [], []
+    if gain.kind != "none":
+        g, _ = gain.evaluate(np.arctan2(yi, xi))
+    else:
+        g = 1.0
+    rp = r2.copy()
+    for _ in range(n_radial):
+        cols_x.append(g * xi * rp)
+        cols_y.append(g * yi * rp)
+        rp = rp * r2
+    if hi_tang is not None:
+        S = 1.0
+        rp = r2.copy()
+        for pj in hi_tang:
+            S = S + pj * rp
+            rp = rp * r2
+        cols_x += [(r2 + 2 * xi * xi) * S, 2 * xi * yi * S]
+        cols_y += [2 * xi * yi * S, (r2 + 2 * yi * yi) * S]
+    A = np.concatenate([np.stack(cols_x, -1), np.stack(cols_y, -1)], 0)
+    return A
+
+
+def fit_inverse(forward: BrownModel, size, framing: str = "same", spec: ModelSpec | str = "R3P2",
+                scale: float | None = None, gain: str | None = None, points=None,
+                grid: int = 256) -> InverseFit:
+    """Fit the closed-form inverse of ``forward`` for one framing.
+
+    Parameters
+    ----------
+    forward : the forward (correction) model.
+    size : ``(W, H)`` of the frame.
+    framing : ``same``, ``fit`` or ``fill`` (module docstring); or pass
+        ``scale`` explicitly (then ``framing`` is recorded as given).
+    spec : the inverse's shape, ``R<n>[P<m>]`` (``DC`` is not allowed: the
+        inverse keeps the forward centre).  Default R3P2 (thesis ch. 5).
+    gain : the inverse's gain kind; default the forward's kind (fitted).
+    points : optional ``(N, 2)`` undistorted / distorted pairs as a tuple
+        ``(undistorted, distorted)`` -- the calibration points; those inside
+        the output domain are added to the grid.
+    grid : samples per axis of the fitting grid over the output frame
+        (its edges included).
+
+    Returns an :class:`InverseFit`.  Raises :class:`ConvergenceError` when
+    the forward model cannot be inverted on the grid (it folds over).
+    """
+    if isinstance(spec, str):
+        spec = parse_model_name(spec)
+    if spec.free_centre:
+        fail("inverse model", "R<n>[P<m>] without DC (the inverse keeps the forward centre)", spec.name)
+    if scale is None:
+        scale = framing_scale(forward, size, framing)
+    scale = float(scale)
+    gain_kind = forward.gain.kind if gain is None else gain
+    w, h = int(size[0]), int(size[1])
+    cx, cy = forward.centre
+    qx = np.linspace(0.0, w - 1.0, min(grid, w))
+    qy = np.linspace(0.0, h - 1.0, min(grid, h))
+    QX, QY = np.meshgrid(qx, qy)
+    px = (cx + (QX - cx) / scale).ravel()
+    py = (cy + (QY - cy) / scale).ravel()
+    res = invert(forward, px, py)
+    if res.n_failed:
+        raise ConvergenceError(
+            f"cannot fit an inverse: the forward model does not invert at {res.n_failed} grid points "
+            f"(e.g. undistorted {res.failed_points(px, py)}); it folds over inside the {framing} frame")
+    dxs, dys = res.x, res.y
+    n_grid = px.size
+    n_points = 0
+    if points is not None:
+        und, dist = points
+        und = np.asarray(und, dtype=np.float64).reshape(-1, 2)
+        dist = np.asarray(dist, dtype=np.float64).reshape(-1, 2)
+        lo_x, hi_x = px.min(), px.max()
+        lo_y, hi_y = py.min(), py.max()
+        m = (und[:, 0] >= lo_x) & (und[:, 0] <= hi_x) & (und[:, 1] >= lo_y) & (und[:, 1] <= hi_y)
+        n_points = int(m.sum())
+        px = np.concatenate([px, und[m, 0]])
+        py = np.concatenate([py, und[m, 1]])
+        dxs = np.concatenate([dxs, dist[m, 0]])
+        dys = np.concatenate([dys, dist[m, 1]])
+    L = 0.5 * float(np.hypot(w, h)) / scale
+    xi = (px - cx) / L
+    yi = (py - cy) / L
+    b = np.concatenate([(dxs - px) / L, (dys - py) / L])
+
+    n_hi = max(spec.n_tangential - 2, 0)
+    base_gain = forward.gain if forward.gain.kind == gain_kind else Gain.unity(gain_kind)
+    g0 = base_gain.vector()
+
+    def solve(theta):
+        gn = base_gain.with_vector(theta[: g0.size]) if g0.size else base_gain
+        hi = theta[g0.size:] if spec.n_tangential else None
+        A = _design(xi, yi, spec.n_radial, gn, hi)
+        beta, *_ = np.linalg.lstsq(A, b, rcond=None)
+        return beta, A @ beta - b, gn, hi
+
+    theta0 = np.concatenate([g0, np.zeros(n_hi)])
+    if theta0.size:
+        from scipy.optimize import least_squares
+
+        sol = least_squares(lambda t: solve(t)[1], theta0, method="lm", xtol=1e-14, ftol=1e-14)
+        theta = sol.x
+    else:
+        theta = theta0
+    beta, resid, gn, hi = solve(theta)
+    n = spec.n_radial
+    radial = tuple(float(beta[i]) / L ** (2 * (i + 1)) for i in range(n))
+    tang: tuple[float, ...] = ()
+    if spec.n_tangential:
+        tang = (float(beta[n]) / L, float(beta[n + 1]) / L) + tuple(
+            float(pj) / L ** (2 * (j + 1)) for j, pj in enumerate(hi))
+    model = BrownModel(forward.centre, radial, tang, gn)
+    err = np.hypot(resid[: px.size], resid[px.size:]) * L
+    stats = {
+        "grid_rms_px": float(np.sqrt(np.mean(err[:n_grid] ** 2))),
+        "grid_max_px": float(err[:n_grid].max()),
+        "grid_samples": int(n_grid),
+        "calibration_points_used": n_points,
+    }
+    if n_points:
+        stats["points_rms_px"] = float(np.sqrt(np.mean(err[n_grid:] ** 2)))
+        stats["points_max_px"] = float(err[n_grid:].max())
+    return InverseFit(model, {"framing": framing, "scale": scale}, stats)
+
+
+def mapping_error(inverse: BrownModel, forward: BrownModel, size, scale: float = 1.0,
+                  refine: int = 0, stride: int = 1, reference=None) -> dict:
+    """Error of the inverse (+ ``refine`` Newton steps) over the output frame.
+
+    Statistic and domain: the Euclidean distance, in source pixels, between
+    the closed-form source position and the exact (Newton, float64) inverse
+    of ``forward``, at every ``stride``-th pixel of the output frame
+    (``stride=1``: every pixel).  Returns ``{"rms_px", "max_px", "p99_px",
+    "pixels"}``.  ``reference``: precomputed ``(map_x, map_y)`` of the same
+    pixels, to share the exact inverse between calls.
+    """
+    px, py = output_positions(size, forward.centre, scale)
+    px, py = px[::stride, ::stride], py[::stride, ::stride]
+    if reference is None:
+        res = invert(forward, px, py)
+        rx, ry = res.x, res.y
+    else:
+        rx, ry = reference
+    x, y = inverse.apply(px, py)
+    if refine:
+        x, y = refine_newton(forward, px, py, x, y, refine)
+    e = np.hypot(x - rx, y - ry)
+    return {"rms_px": float(np.sqrt(np.mean(e * e))), "max_px": float(e.max()),
+            "p99_px": float(np.percentile(e, 99)), "pixels": int(e.size)}
+
+
+def fold_check(forward: BrownModel, size, samples: int = 128):
+    """Where the forward map folds over inside the source frame.
+
+    Based on the Jacobian determinant of Eq 6-1: a valid correction keeps it
+    positive over the whole frame.  Returns ``None`` when it does, otherwise
+    ``(x, y, det)`` of the worst sample (pixels).
+    """
+    w, h = int(size[0]), int(size[1])
+    xs = np.linspace(0.0, w - 1.0, min(samples, w))
+    ys = np.linspace(0.0, h - 1.0, min(samples, h))
+    X, Y = np.meshgrid(xs, ys)
+    J = forward.jacobian(X, Y)
+    det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+    i = np.unravel_index(np.argmin(det), det.shape)
+    if det[i] > 0:
+        return None
+    return float(X[i]), float(Y[i]), float(det[i])

@@ -1,0 +1,242 @@
+"""Float64 CPU reference: the iterative inverse and bilinear resampling.
+
+This module is the yardstick the OpenCL engine is validated against.  It is
+deliberately simple NumPy, float64 throughout, and needs no OpenCL.
+
+Pixel convention: pixel centres at integer coordinates, (0, 0) is the centre
+of the top-left pixel (as OpenCV).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .model import BrownModel
+
+__all__ = [
+    "InverseResult",
+    "invert",
+    "output_positions",
+    "reference_maps",
+    "remap_bilinear",
+    "to_dtype",
+]
+
+
+@dataclass
+class InverseResult:
+    """Result of :func:`invert`.
+
+    ``x``, ``y``: the solutions (float64, input shape); ``converged``: a bool
+    mask; ``iterations``: the Newton iterations taken; ``max_residual``: the
+    largest ``|model(x, y) - target|`` in pixels over converged points.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    converged: np.ndarray
+    iterations: int
+    max_residual: float
+
+    @property
+    def n_failed(self) -> int:
+        return int(self.converged.size - np.count_nonzero(self.converged))
+
+    def failed_points(self, target_x, target_y, limit: int = 5):
+        """Up to ``limit`` ``(x, y)`` targets that did not converge."""
+        idx = np.flatnonzero(~self.converged.ravel())[:limit]
+        tx = np.broadcast_to(target_x, self.converged.shape).ravel()
+        ty = np.broadcast_to(target_y, self.converged.shape).ravel()
+        return [(float(tx[i]), float(ty[i])) for i in idx]
+
+
+def invert(model: BrownModel, tx, ty, x0=None, y0=None, tol: float = 1e-10,
+           max_iter: int = 50) -> InverseResult:
+    """Solve ``model(x, y) = (tx, ty)`` for ``(x, y)`` by Newton's method.
+
+    Applied to the forward model this gives the exact distorted position of an
+    undistorted point: the "guess and refine" method of thesis §2.5 / §5.1,
+    done with the analytic Jacobian.  Float64, vectorised over any shape.
+
+    Parameters
+    ----------
+    model : the map to invert (usually the forward model).
+    tx, ty : target points, pixels.
+    x0, y0 : starting guess; default ``t - (model(t) - t)``, i.e. subtract
+        the correction evaluated at the target (thesis §2.5).
+    tol : convergence tolerance on the residual, pixels.
+    max_iter : iteration limit.
+
+    A step that increases a point's residual is halved (up to 30 times), so
+    the iteration does not run away near a fold.  Points whose residual is
+    still above ``tol`` after ``max_iter`` iterations are reported in
+    ``converged`` (False) rather than raised.
+    """
+    tx = np.asarray(tx, dtype=np.float64)
+    ty = np.asarray(ty, dtype=np.float64)
+    tx, ty = np.broadcast_arrays(tx, ty)
+    shape = tx.shape
+    tx = tx.ravel()
+    ty = ty.ravel()
+    if x0 is None or y0 is None:
+        fx, fy = model.apply(tx, ty)
+        x = 2.0 * tx - fx
+        y = 2.0 * ty - fy
+    else:
+        x = np.broadcast_to(np.asarray(x0, dtype=np.float64), shape).ravel().copy()
+        y = np.broadcast_to(np.asarray(y0, dtype=np.float64), shape).ravel().copy()
+    active = np.arange(tx.size)
+    converged = np.zeros(tx.size, dtype=bool)
+    residual = np.full(tx.size, np.inf)
+    it = 0
+    for it in range(1, max_iter + 1):
+        if active.size == 0:
+            it -= 1
+            break
+        ax, ay = x[active], y[active]
+        fx, fy, J = model.apply_with_jacobian(ax, ay)
+        ex, ey = fx - tx[active], fy - ty[active]
+        err = np.hypot(ex, ey)
+        residual[active] = err
+        done = err <= tol
+        converged[active[done]] = True
+        keep = ~done
+        active = active[keep]
+        if active.size == 0:
+            break
+        ax, ay, ex, ey, err = ax[keep], ay[keep], ex[keep], ey[keep], err[keep]
+        a, b, c, d = J[keep, 0, 0], J[keep, 0, 1], J[keep, 1, 0], J[keep, 1, 1]
+        det = a * d - b * c
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sx = (d * ex - b * ey) / det
+            sy = (-c * ex + a * ey) / det
+        bad = ~np.isfinite(sx) | ~np.isfinite(sy)
+        sx[bad] = ex[bad]
+        sy[bad] = ey[bad]
+        step = np.ones_like(sx)
+        nx, ny = ax - sx, ay - sy
+        for _ in range(30):  # backtracking on points whose residual grew
+            gx, gy = model.apply(nx, ny)
+            nerr = np.hypot(gx - tx[active], gy - ty[active])
+            worse = ~(nerr <= err) & (err > tol)
+            if not worse.any():
+                break
+            step[worse] *= 0.5
+            nx = np.where(worse, ax - step * sx, nx)
+            ny = np.where(worse, ay - step * sy, ny)
+        x[active] = nx
+        y[active] = ny
+    else:
+        # final residual check after the last update
+        if active.size:
+            fx, fy = model.apply(x[active], y[active])
+            err = np.hypot(fx - tx[active], fy - ty[active])
+            residual[active] = err
+            converged[active[err <= tol]] = True
+    good = converged
+    max_res = float(residual[good].max()) if good.any() else float("inf")
+    return InverseResult(x.reshape(shape), y.reshape(shape), good.reshape(shape), it, max_res)
+
+
+def output_positions(size, centre, scale: float = 1.0):
+    """Undistorted positions of every output pixel for a framing scale.
+
+    Output pixel ``q = (u, v)`` (integer pixel centres, ``size = (W, H)``)
+    shows the undistorted position ``p = c + (q - c) / scale`` where ``c`` is
+    the distortion centre: ``scale > 1`` magnifies, ``scale < 1`` shows more.
+    Returns float64 ``(px, py)`` of shape ``(H, W)``.
+    """
+    w, h = int(size[0]), int(size[1])
+    u = np.arange(w, dtype=np.float64)
+    v = np.arange(h, dtype=np.float64)
+    px = centre[0] + (u - centre[0]) / scale
+    py = centre[1] + (v - centre[1]) / scale
+    return np.broadcast_to(px[None, :], (h, w)), np.broadcast_to(py[:, None], (h, w))
+
+
+def reference_maps(forward: BrownModel, size, scale: float = 1.0, tol: float = 1e-10,
+                   max_iter: int = 50, strict: bool = True):
+    """Exact source-position maps of a frame: the Newton inverse of ``forward``.
+
+    Returns float64 ``(map_x, map_y)`` of shape ``(H, W)``: for each output
+    pixel, the distorted (source) position whose correction lands on it.
+    With ``strict`` a point that does not converge raises
+    :class:`~unbend.errors.ConvergenceError` naming where.
+    """
+    px, py = output_positions(size, forward.centre, scale)
+    res = invert(forward, px, py, tol=tol, max_iter=max_iter)
+    if strict and res.n_failed:
+        from ..errors import ConvergenceError
+
+        pts = res.failed_points(px, py)
+        raise ConvergenceError(
+            f"the forward model cannot be inverted at {res.n_failed} of {res.converged.size} "
+            f"output pixels (e.g. undistorted positions {pts}); the model folds over there")
+    return res.x, res.y
+
+
+def remap_bilinear(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray,
+                   border: str = "constant", border_value: float = 0.0) -> np.ndarray:
+    """Float64 bilinear resampling (Eq 2-2) of ``image`` at ``(map_x, map_y)``.
+
+    ``image``: HxW or HxWxC (C = 1, 3, 4), any numeric dtype.  Returns
+    float64 of shape ``map_x.shape`` (+ ``(C,)``) -- no rounding; see
+    :func:`to_dtype`.
+
+    Border semantics (same as the engine, and as ``cv2.remap`` with
+    ``INTER_LINEAR``): each of the four taps ``(x0, y0) ... (x0+1, y0+1)``
+    with ``x0 = floor(x)`` that lies outside the image takes the border value
+    (``constant``) or the nearest edge pixel (``replicate``).  So a position
+    whose whole 2x2 neighbourhood is inside is plain bilinear interpolation,
+    one within a pixel of the edge blends towards the border value, and one
+    further out is the border value.  Non-finite positions give the border
+    value (``constant``) or are clamped (``replicate``).
+    """
+    img = np.asarray(image)
+    if img.ndim == 2:
+        src = img[:, :, None].astype(np.float64)
+    elif img.ndim == 3:
+        src = img.astype(np.float64)
+    else:
+        raise ValueError(f"image: expected HxW or HxWxC, got shape {img.shape}")
+    h, w, c = src.shape
+    mx = np.asarray(map_x, dtype=np.float64)
+    my = np.asarray(map_y, dtype=np.float64)
+    finite = np.isfinite(mx) & np.isfinite(my)
+    mx = np.where(finite, mx, -2.0)
+    my = np.where(finite, my, -2.0)
+    # keep far-away positions representable as ints
+    mx = np.clip(mx, -2.0, w + 1.0)
+    my = np.clip(my, -2.0, h + 1.0)
+    x0 = np.floor(mx)
+    y0 = np.floor(my)
+    ax = (mx - x0)[..., None]
+    ay = (my - y0)[..., None]
+    x0 = x0.astype(np.int64)
+    y0 = y0.astype(np.int64)
+
+    def tap(xi, yi):
+        inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+        vals = src[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)]
+        if border == "constant":
+            vals = np.where(inside[..., None], vals, float(border_value))
+        return vals
+
+    if border not in ("constant", "replicate"):
+        raise ValueError(f"border: expected 'constant' or 'replicate', got {border!r}")
+    out = (1 - ay) * ((1 - ax) * tap(x0, y0) + ax * tap(x0 + 1, y0)) + \
+        ay * ((1 - ax) * tap(x0, y0 + 1) + ax * tap(x0 + 1, y0 + 1))
+    if border == "constant":
+        out = np.where(finite[..., None], out, float(border_value))
+    return out[..., 0] if img.ndim == 2 else out
+
+
+def to_dtype(values: np.ndarray, dtype) -> np.ndarray:
+    """Convert float64 samples to ``dtype``: round half up (to nearest) and
+    saturate for integer types (as the kernels do), plain cast for floats."""
+    dtype = np.dtype(dtype)
+    if dtype.kind in "ui":
+        info = np.iinfo(dtype)
+        return np.clip(np.floor(values + 0.5), info.min, info.max).astype(dtype)
+    return values.astype(dtype)

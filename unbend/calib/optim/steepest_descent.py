@@ -1,0 +1,101 @@
+"""Steepest descent with Powell's quadratic-interpolation line search.
+
+Based on: thesis §2.6.1, Eq 2-3.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Optional
+
+import numpy as np
+
+from .common import (DEFAULT_LINE_SEARCH_MAX_STEP, Criteria, OptimResult, ScaledProblem,
+                     Timer, as_scale, as_vector, call_callback, central_gradient,
+                     check_no_options, make_result, powell_line_search, resolve_criteria)
+
+__all__ = ["steepest_descent"]
+
+METHOD = "steepest-descent"
+
+
+def steepest_descent(fun: Optional[Callable], x0, scale=None,
+                     criteria: Optional[Criteria] = None,
+                     callback: Optional[Callable] = None,
+                     residuals: Optional[Callable] = None,
+                     **method_options) -> OptimResult:
+    """Minimise ``fun`` by steepest descent (Eq 2-3).
+
+    Each iteration: central-difference gradient ``g`` (2N evaluations,
+    step ``criteria.grad_delta``), direction ``d = -g / |g|``, then Powell's
+    line search (:func:`~unbend.calib.optim.common.powell_line_search`)
+    along ``d`` with bracket ``criteria.max_step`` (default 1) and tolerance
+    ``criteria.min_step``.
+
+    Parameters
+    ----------
+    fun : callable ``fun(x) -> float``
+        Objective of the unscaled parameters ``x``, shape ``(N,)``.  May be
+        ``None`` if ``residuals`` is given (objective ``sum(r**2)``).
+    x0 : array_like, shape (N,)
+        Start, unscaled.
+    scale : array_like, shape (N,), scalar or None
+        ``x = z * scale``; ``None`` means ones.
+    criteria : Criteria or None
+        Stopping criteria in scaled units; ``None`` means
+        :meth:`Criteria.thesis_4_2`.
+    callback : callable ``callback(iteration, x, f) -> bool`` or None
+        Called after every iteration with the unscaled ``x``; returning True
+        stops the run (``converged=False``).
+    residuals : callable or None
+        Only used when ``fun`` is None.
+
+    Returns
+    -------
+    OptimResult
+        ``iterations`` is the number of line searches performed.
+
+    Stops (``converged=True``) when ``|g| <= grad_tol``, when a step is shorter
+    than ``min_step`` or when the line search finds no decrease for steps of
+    at least ``min_step``; (``converged=False``) after ``max_iter``
+    iterations, on a non-finite objective or gradient, or on callback request.
+
+    Based on: thesis §2.6.1, Eq 2-3; criteria of §4.2.
+    """
+    check_no_options(METHOD, method_options)
+    timer = Timer()
+    x0 = as_vector(x0)
+    crit = resolve_criteria(criteria)
+    problem = ScaledProblem(fun, as_scale(scale, x0.size),
+                            residuals if fun is None else None)
+    max_step = crit.max_step if crit.max_step is not None else DEFAULT_LINE_SEARCH_MAX_STEP
+
+    z = problem.z(x0)
+    f = problem.f(z)
+    k = 0
+    while True:
+        if not math.isfinite(f):
+            return make_result(problem, z, f, k, timer, False,
+                               "objective is not finite", METHOD)
+        g, _ = central_gradient(problem.f, z, crit.grad_delta)
+        gnorm = float(np.linalg.norm(g))
+        if gnorm <= crit.grad_tol:
+            return make_result(problem, z, f, k, timer, True,
+                               f"gradient norm {gnorm:.3g} <= grad_tol", METHOD)
+        if not math.isfinite(gnorm):
+            return make_result(problem, z, f, k, timer, False,
+                               "gradient is not finite", METHOD)
+        if k >= crit.max_iter:
+            return make_result(problem, z, f, k, timer, False,
+                               f"max_iter ({crit.max_iter}) reached", METHOD)
+        ls = powell_line_search(problem.f, z, f, -g, max_step, crit.min_step)
+        if not ls.success:
+            return make_result(problem, z, f, k, timer, True,
+                               "line search found no decrease for steps >= min_step",
+                               METHOD)
+        z, f = ls.z, ls.f
+        k += 1
+        if call_callback(callback, k, problem.x(z), f):
+            return make_result(problem, z, f, k, timer, False, "stopped by callback", METHOD)
+        if ls.alpha < crit.min_step:
+            return make_result(problem, z, f, k, timer, True,
+                               f"step {ls.alpha:.3g} < min_step", METHOD)

@@ -1,0 +1,204 @@
+"""``unbend calibrate``: chessboard images or line files -> a calibration file."""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+from ._common import Progress, print_json
+
+DEFAULTS = {"model": "R3P2", "gain": "none", "optimizer": "least-squares", "measure": "rms",
+            "inverse": "R3P2"}
+
+
+def _pattern(text: str):
+    try:
+        a, b = text.lower().split("x")
+        c, r = int(a), int(b)
+        if c < 2 or r < 2:
+            raise ValueError
+        return c, r
+    except ValueError:
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"expected COLSxROWS of inner corners like 9x6, got {text!r}")
+
+
+def add_parser(sub, verb):
+    from ..calib.calibrate import MEASURES, OPTIMIZERS, SCALINGS
+    from ..calib.model import GAIN_KINDS
+
+    p = sub.add_parser(
+        verb, help="fit a lens model to chessboard images or line files",
+        description="Plumb-line calibration (thesis ch. 3-6): fit Brown's forward model to lines "
+                    "that should be straight, then its closed-form inverse; writes an "
+                    "unbend-calibration/1 JSON file.")
+    p.add_argument("images", nargs="*", help="chessboard images, directories or globs")
+    p.add_argument("--points", action="append", default=[], metavar="LINES.json",
+                   help="line file(s): JSON list of lines, each a list of [x, y] pixels")
+    p.add_argument("--image-size", metavar="WxH", help="frame size (required with --points only)")
+    p.add_argument("--pattern", type=_pattern, default=(9, 6), help="inner corners, COLSxROWS (default 9x6)")
+    p.add_argument("-o", "--output", required=True, help="calibration file to write (JSON)")
+    p.add_argument("--model", default=DEFAULTS["model"], help="R<n>[P<m>][DC] (default %(default)s)")
+    p.add_argument("--gain", default=DEFAULTS["gain"], choices=GAIN_KINDS, help="angular gain (default %(default)s)")
+    p.add_argument("--optimizer", default=DEFAULTS["optimizer"], choices=OPTIMIZERS,
+                   help="(default %(default)s)")
+    p.add_argument("--measure", default=DEFAULTS["measure"], choices=MEASURES, help="(default %(default)s)")
+    p.add_argument("--scaling", default="thesis", choices=SCALINGS,
+                   help="optimiser parameter scaling (default: Table 4.3 adapted to the frame)")
+    p.add_argument("--max-iter", type=int, default=None, help="optimiser iteration limit")
+    p.add_argument("--inverse", default=DEFAULTS["inverse"],
+                   help="inverse model R<n>[P<m>] or 'auto' (default %(default)s)")
+    p.add_argument("--framing", default="same", choices=("same", "fit", "fill"),
+                   help="output framing the inverse is fitted for (default %(default)s)")
+    p.add_argument("--target", type=float, default=0.01,
+                   help="--inverse auto: max mapping error over the frame, px (default 0.01)")
+    p.add_argument("--holdout", type=int, default=0, metavar="K",
+                   help="keep every K-th image (or line) out of the fit and report its straightness")
+    p.add_argument("--skip-other-sizes", action="store_true",
+                   help="skip images whose size differs from the first (default: error)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from ..calib import calibrate as C
+    from ..calib.calfile import save_calibration
+    from ..calib.optim import Criteria
+    from ..errors import CalibrationError
+    from ..workflows.inputs import expand_inputs
+
+    t0 = time.perf_counter()
+    out_path = Path(args.output)
+    if not args.images and not args.points:
+        raise CalibrationError("give chessboard images or --points LINES.json")
+    inputs = [p for p, _ in expand_inputs(args.images)] if args.images else []
+    for p in inputs + [Path(x) for x in args.points]:
+        if out_path.exists() and os.path.samefile(p, out_path):
+            raise CalibrationError(f"{out_path}: refusing to overwrite an input")
+    if not out_path.parent.exists() and str(out_path.parent):
+        raise CalibrationError(f"{out_path}: directory {out_path.parent} does not exist")
+
+    summary: dict = {"inputs": {}}
+    lines_train, lines_hold, idx_train = [], [], []
+    size = None
+    if inputs:
+        from ..calib.detect import detect_images
+
+        prog = Progress(len(inputs), "detect", quiet=args.quiet or args.json)
+        det = detect_images(inputs, args.pattern, progress=lambda i, n, p: prog.update(),
+                            on_size_mismatch="skip" if args.skip_other_sizes else "error")
+        prog.close()
+        size = det.image_size
+        from ..calib.detect import corners_to_lines
+
+        found = det.found
+        used, held = [], []
+        for k, d in enumerate(found, start=1):
+            ls = corners_to_lines(d.corners, det.pattern)
+            if args.holdout and k % args.holdout == 0:
+                lines_hold += ls
+                held.append(d.path)
+            else:
+                lines_train += ls
+                idx_train += [k] * len(ls)
+                used.append(d.path)
+        summary["inputs"] = {"images": len(inputs), "found": len(found), "used": used,
+                             "holdout": held, "not_found": det.not_found,
+                             "skipped_other_size": [p for p, _ in det.skipped]}
+        if not args.quiet and not args.json and det.not_found:
+            print(f"pattern {args.pattern[0]}x{args.pattern[1]} not found in {len(det.not_found)} "
+                  f"image(s), skipped: " + ", ".join(det.not_found), file=sys.stderr)
+    if args.points:
+        from ..calib.detect import load_lines
+
+        allp = []
+        for f in args.points:
+            allp += load_lines(f)
+        k0 = len(lines_train)
+        for k, l in enumerate(allp, start=1):
+            if args.holdout and not inputs and k % args.holdout == 0:
+                lines_hold.append(l)
+            else:
+                lines_train.append(l)
+        summary["inputs"]["line_files"] = list(args.points)
+        summary["inputs"]["lines"] = len(allp)
+        if size is None:
+            if not args.image_size:
+                raise CalibrationError("--points needs --image-size WxH (the frame the points come from)")
+            try:
+                w, h = (int(v) for v in args.image_size.lower().split("x"))
+                size = (w, h)
+            except ValueError:
+                raise CalibrationError(f"--image-size: expected WxH like 1280x720, got {args.image_size!r}")
+    if not lines_train:
+        raise CalibrationError("no usable lines: the pattern was found in no image")
+    crit = Criteria(max_iter=args.max_iter) if args.max_iter else None
+    train = C.LineSet(lines_train)
+    hold = C.LineSet(lines_hold) if lines_hold else None
+
+    bar = Progress(None, "fit", quiet=args.quiet or args.json)
+
+    def cb(it, x, f):
+        bar.update(1, note=f"error {f:.5f}")
+
+    cal = C.calibrate_lines(train, size, model=args.model, gain=args.gain, optimizer=args.optimizer,
+                            measure=args.measure, inverse=args.inverse, framing=args.framing,
+                            target=args.target, scaling=args.scaling, criteria=crit, holdout=hold,
+                            callback=cb, source=summary["inputs"])
+    bar.close()
+    save_calibration(cal, out_path)
+    fit = cal.fit
+    summary.update({
+        "output": str(out_path),
+        "image_size": list(size),
+        "model": fit["model"], "gain": fit["gain"], "measure": fit["measure"],
+        "optimizer": fit["optimizer"],
+        "straightness": fit["straightness"],
+        "inverse_error": fit["inverse_error"],
+        "inverse_note": fit["inverse_note"],
+        "wall_time_s": time.perf_counter() - t0,
+    })
+    if "skewness_deg" in fit:
+        summary["skewness_deg"] = fit["skewness_deg"]
+    if args.json:
+        print_json(summary)
+        return 0
+    _print_summary(summary)
+    return 0
+
+
+def _print_summary(s: dict) -> None:
+    inp = s["inputs"]
+    if "images" in inp:
+        print(f"images: {inp['found']} of {inp['images']} with the pattern; "
+              f"{len(inp['used'])} used for the fit, {len(inp['holdout'])} held out")
+    if "lines" in inp:
+        print(f"line files: {len(inp['line_files'])} with {inp['lines']} lines")
+    o = s["optimizer"]
+    print(f"model {s['model']} gain {s['gain']}, measure {s['measure']}, optimizer {o['method']}: "
+          f"{o['iterations']} iterations, {o['nfev']} evaluations, {o['wall_time']:.2f} s, "
+          f"{'converged' if o['converged'] else 'NOT converged'} ({o['message']})")
+    for part in ("train", "holdout"):
+        st = s["straightness"].get(part)
+        if st:
+            print(f"straightness ({part}, RMS over {st['after']['points']} corners, source px): "
+                  f"{st['before']['rms_px']:.4f} before -> {st['after']['rms_px']:.4f} after "
+                  f"(max {st['before']['max_px']:.3f} -> {st['after']['max_px']:.3f})")
+    if "skewness_deg" in s:
+        print(f"skewness (Eq 6-8): {s['skewness_deg']:.4f} degrees")
+    ie = s["inverse_error"]
+    print(f"inverse {ie['model']} for framing {ie['domain']['framing']} (scale {ie['domain']['scale']:.6f}):")
+    for k in ("refine0", "refine1", "refine2"):
+        fr = ie["frame"][k]
+        line = f"  {k}: every output pixel RMS {fr['rms_px']:.2e} max {fr['max_px']:.2e} px"
+        if ie["points"]:
+            pt = ie["points"][k]
+            line += f"; calibration points RMS {pt['rms_px']:.2e} max {pt['max_px']:.2e} px"
+        print(line)
+    print(s["inverse_note"])
+    print(f"wrote {s['output']} in {s['wall_time_s']:.1f} s")

@@ -1,0 +1,26 @@
+"""``unbend info``: the OpenCL platforms and devices found."""
+from __future__ import annotations
+
+from ._common import print_json
+
+
+def add_parser(sub, verb):
+    p = sub.add_parser(verb, help="list OpenCL platforms and devices",
+                       description="List the OpenCL platforms and devices unbend can use.")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from .. import __version__
+    from ..host.context import list_devices
+
+    devices = list_devices()
+    if args.json:
+        print_json({"unbend": __version__, "devices": devices})
+        return 0
+    print(f"unbend {__version__}")
+    for d in devices:
+        print(f"  [{d['index']}] {d['platform']} / {d['device']} ({d['type']}, {d['version']}, "
+              f"{d['compute_units']} CUs, {d['global_mem_bytes'] // 2**20} MiB)")
+    return 0

@@ -1,0 +1,1 @@
+"""The jobs users come for: batch correction, video, the demo, reports."""

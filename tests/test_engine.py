@@ -1,0 +1,533 @@
+"""The OpenCL engine against the float64 reference (unbend.calib.reference).
+
+Tolerances (one place, see ``assert_close_to_reference``):
+
+* integer outputs: at most 1 LSB at every pixel -- the kernel computes its
+  source positions in float32 (~1e-5 px from the float64 ones on these small
+  frames), so a value sitting on a rounding boundary may round the other way;
+* float32 outputs: within 1e-4 of the value range (the data range is [0, 1]
+  and neighbouring pixels differ by up to the whole range, so 1e-5 px of
+  position difference is up to 1e-5 of the range, plus float32 arithmetic).
+
+Images are random uniform noise plus a smooth pattern (never zeros, never
+integer positions: the lenses put every source position off the grid).
+"""
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from unbend.calib.calfile import Calibration, save_calibration
+from unbend.calib.inverse import refine_newton
+from unbend.calib.model import BrownModel, Gain
+from unbend.calib.reference import invert, output_positions, remap_bilinear, to_dtype
+from unbend.errors import CalibrationError, ImageError
+from unbend.host import engine as engine_mod
+from unbend.host.engine import Undistorter
+
+W, H = 160, 120
+L = 0.5 * math.hypot(W, H)          # 100 px: normalised coefficient k gives k * 100 px at the corner
+
+DTYPES = [np.uint8, np.uint16, np.float32]
+CHANNELS = [1, 3, 4]
+BORDERS = ["constant", "replicate"]
+FRAMINGS = ["same", "fit", "fill"]
+BORDER_VALUES = {np.uint8: 37, np.uint16: 12345, np.float32: 0.625}
+
+
+def _lens(kind: str, size=(W, H)) -> BrownModel:
+    """Forward (correction) models scaled to ``size``.
+
+    ``mild``: barrel, about 10 px displacement at the corners of 160x120;
+    ``strong``: wide angle, about 60 px at the corners; ``gain-<kind>``: a
+    moderate lens with each angular gain.
+    """
+    w, h = size
+    Ln = 0.5 * math.hypot(w, h)
+    cx, cy = 0.5 * (w - 1) + 1.8 * w / W, 0.5 * (h - 1) - 1.3 * h / H   # off-centre, fractional
+    if kind == "mild":
+        return BrownModel((cx, cy), (0.08 / Ln ** 2, 0.02 / Ln ** 4), (0.001 / Ln, -0.002 / Ln))
+    if kind == "strong":
+        return BrownModel((cx, cy), (0.4 / Ln ** 2, 0.2 / Ln ** 4), (0.002 / Ln, -0.001 / Ln))
+    gains = {
+        "conic": {"b": 1.1, "alpha": 0.4},
+        "zero-order": {"a": 0.01, "b": 1.0, "alpha": 0.5},
+        "first-order": {"a": 0.003, "b": math.pi, "c": 1.0, "alpha": 0.2},
+        "sine": {"a": 0.05, "b": 1.0, "alpha": -0.3},
+    }
+    g = kind.split("-", 1)[1]
+    return BrownModel((cx, cy), (0.15 / Ln ** 2, 0.03 / Ln ** 4), (0.001 / Ln, -0.002 / Ln),
+                      Gain(g, gains[g]))
+
+
+@functools.lru_cache(maxsize=None)
+def calibration(kind: str, size=(W, H)) -> Calibration:
+    """A calibration without a stored inverse: ``inverse_for`` fits (and caches) one."""
+    return Calibration(tuple(size), _lens(kind, size))
+
+
+def textured(shape, dtype, seed=0) -> np.ndarray:
+    """Uniform noise plus a smooth pattern over most of the dtype's range."""
+    rng = np.random.default_rng(seed)
+    h, w = shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    smooth = 0.5 + 0.4 * np.sin(xx / 9.0 + 0.3) * np.cos(yy / 7.0 - 0.2)
+    if len(shape) == 3:
+        smooth = smooth[..., None] * np.linspace(1.0, 0.6, shape[2])
+    v = 0.5 * smooth + 0.5 * rng.uniform(0.0, 1.0, shape)
+    dt = np.dtype(dtype)
+    if dt.kind == "u":
+        return np.floor(v * np.iinfo(dt).max).astype(dt)
+    return v.astype(dt)
+
+
+def source_positions(u: Undistorter):
+    """Float64 source positions of the same inverse model + the same Newton steps."""
+    px, py = output_positions(u.size, u.forward.centre, u.scale)
+    x, y = u.inverse.apply(px, py)
+    return refine_newton(u.forward, px, py, x, y, u.refine)
+
+
+def reference_output(u: Undistorter, image):
+    x, y = source_positions(u)
+    vals = remap_bilinear(image, x, y, u.border, u.border_value)
+    return to_dtype(vals, u.dtype)
+
+
+def assert_close_to_reference(got, ref, dtype):
+    dt = np.dtype(dtype)
+    assert got.shape == ref.shape and got.dtype == ref.dtype
+    if dt.kind == "u":
+        diff = np.abs(got.astype(np.int64) - ref.astype(np.int64))
+        assert diff.max() <= 1, f"max |diff| {diff.max()} LSB at {np.unravel_index(diff.argmax(), diff.shape)}"
+    else:
+        diff = np.abs(got.astype(np.float64) - ref.astype(np.float64))
+        assert diff.max() <= 1e-4, f"max |diff| {diff.max()} (range 1)"
+
+
+# ---------------------------------------------------------------- resampling
+@pytest.mark.parametrize("framing", FRAMINGS)
+@pytest.mark.parametrize("border", BORDERS)
+@pytest.mark.parametrize("channels", CHANNELS)
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: np.dtype(d).name)
+@pytest.mark.parametrize("lens", ["mild", "strong"])
+def test_matches_reference(device, lens, dtype, channels, border, framing):
+    u = Undistorter(calibration(lens), channels=channels, dtype=dtype, framing=framing,
+                    border=border, border_value=BORDER_VALUES[dtype], device=device)
+    shape = (H, W) if channels == 1 else (H, W, channels)
+    img = textured(shape, dtype, seed=channels)
+    got = u(img)
+    ref = reference_output(u, img)
+    assert_close_to_reference(got, ref, dtype)
+    # the constant border is really exercised (fit shows outside the source)
+    if border == "constant" and framing == "fit":
+        assert np.count_nonzero(got == np.asarray(BORDER_VALUES[dtype], dtype)) > 0
+
+
+@pytest.mark.parametrize("lens", ["gain-conic", "gain-zero-order", "gain-first-order", "gain-sine"])
+@pytest.mark.parametrize("refine", [0, 1, 2])
+def test_gains_maps_match_float64(device, lens, refine):
+    """Both the inverse's and the forward's gain (the Newton steps) match the float64 model."""
+    u = Undistorter(calibration(lens), refine=refine, device=device)
+    assert u.inverse.gain.kind == lens.split("-", 1)[1]
+    mx, my = u.maps()
+    x, y = source_positions(u)
+    e = np.hypot(mx - x, my - y)
+    assert e.max() < 1e-4, e.max()
+    img = textured((H, W, 3), np.uint8, seed=refine)
+    u3 = Undistorter(calibration(lens), channels=3, refine=refine, device=device)
+    assert_close_to_reference(u3(img), reference_output(u3, img), np.uint8)
+
+
+# ------------------------------------------------------------- mapping error
+@pytest.mark.parametrize("lens", ["mild", "strong"])
+@pytest.mark.parametrize("refine", [0, 1, 2])
+def test_maps_within_reported_error(device, lens, refine):
+    u = Undistorter(calibration(lens), refine=refine, device=device)
+    me = u.mapping_error
+    assert set(me) >= {"rms_px", "max_px", "pixels", "refine"}
+    assert me["refine"] == refine and me["pixels"] == W * H and me["stride"] == 1
+    mx, my = u.maps()
+    assert mx.dtype == np.float32 and mx.shape == (H, W) and my.shape == (H, W)
+    px, py = output_positions(u.size, u.forward.centre, u.scale)
+    exact = invert(u.forward, px, py)
+    assert exact.n_failed == 0
+    e = np.hypot(mx - exact.x, my - exact.y)
+    assert e.max() <= me["max_px"] * (1 + 1e-9) + 1e-12
+    assert abs(np.sqrt(np.mean(e * e)) - me["rms_px"]) <= 1e-9 + 1e-6 * me["rms_px"]
+    if refine == 2:
+        assert me["max_px"] <= 0.01
+
+
+@pytest.mark.parametrize("framing", FRAMINGS)
+@pytest.mark.parametrize("lens", ["mild", "strong"])
+def test_auto_refine_picks_fewest_steps(device, lens, framing):
+    u = Undistorter(calibration(lens), framing=framing, device=device)
+    assert u.refine == u.mapping_error["refine"]
+    assert u.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
+    if u.refine > 0:
+        fewer = Undistorter(calibration(lens), framing=framing, refine=u.refine - 1, device=device)
+        assert fewer.mapping_error["max_px"] > engine_mod.REFINE_TOLERANCE_PX
+    if lens == "strong":
+        assert u.refine >= 1           # the closed form alone misses 0.01 px on this lens
+
+
+def test_auto_refine_warns_when_two_steps_miss(device, caplog):
+    strong = _lens("strong")
+    bad = Calibration((W, H), strong, inverse=BrownModel(strong.centre, (0.0,), ()),
+                      domain={"framing": "same", "scale": 1.0})
+    with caplog.at_level(logging.WARNING, logger="unbend.host.engine"):
+        u = Undistorter(bad, device=device)
+    assert u.refine == 2
+    assert u.mapping_error["max_px"] > engine_mod.REFINE_TOLERANCE_PX
+    assert any("Newton steps" in r.getMessage() for r in caplog.records)
+
+
+def test_refit_beats_extrapolation(device):
+    """An inverse fitted for 'fit' beats the 'same' inverse used at the 'fit' scale."""
+    cal = calibration("strong")
+    refit = Undistorter(cal, framing="fit", refine=0, device=device)
+    same_inv, _ = cal.inverse_for("same")
+    extrap_cal = Calibration(cal.image_size, cal.forward, inverse=same_inv,
+                             domain={"framing": "fit", "scale": refit.scale})
+    extrap = Undistorter(extrap_cal, framing="fit", refine=0, device=device)
+    assert extrap.inverse is same_inv and extrap.scale == refit.scale
+    a, b = refit.mapping_error, extrap.mapping_error
+    assert a["max_px"] < 0.5 * b["max_px"], (a, b)
+    assert a["rms_px"] < 0.5 * b["rms_px"], (a, b)
+
+
+def test_large_frame_precision(device):
+    """Float32 stays within 1e-3 px of the float64 evaluation of the same model
+    (+ the same Newton steps) on a 4096x4096 frame; the kernel computes every
+    pixel, the comparison uses a strided subset."""
+    size = (4096, 4096)
+    Ln = 0.5 * math.hypot(*size)
+    fwd = BrownModel((2049.37, 2046.81), (0.35 / Ln ** 2, 0.15 / Ln ** 4), (0.002 / Ln, -0.001 / Ln),
+                     Gain("conic", {"b": 1.05, "alpha": 0.3}))
+    cal = Calibration(size, fwd)
+    for refine in (0, 2):
+        u = Undistorter(cal, refine=refine, device=device)
+        mx, my = u.maps()
+        assert mx.shape == (4096, 4096)
+        s = 13
+        px, py = output_positions(size, fwd.centre, u.scale)
+        px, py = px[::s, ::s], py[::s, ::s]
+        x, y = u.inverse.apply(px, py)
+        x, y = refine_newton(fwd, px, py, x, y, refine)
+        e = np.hypot(mx[::s, ::s] - x, my[::s, ::s] - y)
+        assert e.max() < 1e-3, e.max()
+        # the last row / column too (the corners are the worst conditioned)
+        for sl in (np.s_[-1, :], np.s_[:, -1]):
+            pxe, pye = output_positions(size, fwd.centre, u.scale)
+            xe, ye = u.inverse.apply(pxe[sl], pye[sl])
+            xe, ye = refine_newton(fwd, pxe[sl], pye[sl], xe, ye, refine)
+            assert np.hypot(mx[sl] - xe, my[sl] - ye).max() < 1e-3
+
+
+def test_large_frame_uses_stride(device, monkeypatch):
+    monkeypatch.setattr(engine_mod, "FULL_CHECK_PIXELS", 100 * 60)
+    u = Undistorter(calibration("mild"), device=device)
+    me = u.mapping_error
+    assert me["stride"] == 2 and me["pixels"] == 60 * 80
+
+
+# ----------------------------------------------------------------- round trip
+@pytest.mark.parametrize("dtype", [np.float32, np.uint8], ids=lambda d: np.dtype(d).name)
+@pytest.mark.parametrize("lens", ["mild", "strong", "gain-conic"])
+def test_round_trip(device, lens, dtype):
+    """Distort an ideal smooth image with a known forward model, correct it,
+    compare with the ideal in the valid interior."""
+    fwd = _lens(lens)
+
+    def ideal(x, y):
+        return 0.5 + 0.3 * np.sin(2 * np.pi * x / 57.0 + 0.4) * np.cos(2 * np.pi * y / 47.0) + \
+            0.1 * x / W
+
+    yd, xd = np.mgrid[0:H, 0:W].astype(np.float64)
+    ux, uy = fwd.apply(xd, yd)                          # where each distorted pixel belongs
+    distorted = ideal(ux, uy)
+    scale = np.iinfo(dtype).max if np.dtype(dtype).kind == "u" else 1.0
+    img = to_dtype(distorted * scale, dtype)
+    u = Undistorter(calibration(lens), dtype=dtype, device=device)
+    out = u(img).astype(np.float64) / scale
+    mx, my = u.maps()
+    valid = (mx >= 1) & (mx <= W - 2) & (my >= 1) & (my <= H - 2)
+    assert valid.mean() > 0.6
+    q_y, q_x = np.mgrid[0:H, 0:W].astype(np.float64)
+    truth = ideal(q_x, q_y)
+    err = np.abs(out - truth)[valid]
+    # bilinear interpolation error of this pattern, |f''| h^2 / 4 ~ 0.3 (2 pi / 47)^2 / 4 ~ 0.0014,
+    # grows with the square of the lens's compression (about 2 at the strong lens's corners);
+    # integer types add up to one LSB of rounding (once when rendering, once when correcting)
+    lsb = 1.0 / scale if np.dtype(dtype).kind == "u" else 0.0
+    assert err.max() < 0.006 + lsb, err.max()
+    assert np.sqrt(np.mean(err ** 2)) < 0.0015 + 0.5 * lsb
+    # and the uncorrected image is far off (the test has power)
+    assert np.abs(distorted - truth)[valid].max() > 0.1
+
+
+# ------------------------------------------------------------------ interface
+def test_layouts_and_out(device):
+    cal = calibration("mild")
+    u1 = Undistorter(cal, device=device)
+    img = textured((H, W), np.uint8, seed=5)
+    ref = u1(img)
+    assert ref.shape == (H, W)
+    out3 = u1(img[:, :, None])                              # HxWx1 accepted
+    assert out3.shape == (H, W, 1) and np.array_equal(out3[..., 0], ref)
+    big = np.zeros((H, 2 * W), np.uint8)
+    big[:, ::2] = img
+    assert np.array_equal(u1(big[:, ::2]), ref)             # non-contiguous input
+    ro = img.copy()
+    ro.flags.writeable = False
+    assert np.array_equal(u1(ro), ref)                      # read-only input
+    fortran = np.asfortranarray(img)
+    assert np.array_equal(u1(fortran), ref)
+    out = np.empty((H, W), np.uint8)
+    assert u1(img, out=out) is out and np.array_equal(out, ref)
+    outbig = np.zeros((H, 2 * W), np.uint8)
+    res = u1(img, out=outbig[:, 1::2])                      # non-contiguous out
+    assert np.array_equal(res, ref) and np.array_equal(outbig[:, 1::2], ref)
+    rgb = textured((H, W, 3), np.uint8, seed=6)
+    u3 = Undistorter(cal, channels=3, device=device)
+    ref3 = u3(rgb)
+    assert np.array_equal(u3(np.ascontiguousarray(rgb[:, :, ::-1])[:, :, ::-1]), ref3)
+
+
+@pytest.mark.parametrize("image, message", [
+    (np.zeros((H, W), np.uint16), "expected uint8 HxWx3, got uint16 (120, 160)"),
+    (np.zeros((H, W, 3), np.uint16), "expected uint8 HxWx3, got uint16 (120, 160, 3)"),
+    (np.zeros((H, W, 4), np.uint8), "expected uint8 HxWx3, got uint8 (120, 160, 4)"),
+    (np.zeros((H, W), np.uint8), "expected uint8 HxWx3, got uint8 (120, 160)"),
+    (np.zeros((H, W, 3, 1), np.uint8), "got uint8 (120, 160, 3, 1)"),
+    (np.zeros((W, H, 3), np.uint8), "expected size 160x120"),
+    (np.zeros((H + 1, W, 3), np.uint8), "got 160x121"),
+    ([[1, 2], [3, 4]], "numpy array"),
+])
+def test_bad_images(device, image, message):
+    u = Undistorter(calibration("mild"), channels=3, device=device)
+    with pytest.raises(ImageError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        u(image)
+
+
+def test_bad_out(device):
+    u = Undistorter(calibration("mild"), device=device)
+    img = textured((H, W), np.uint8)
+    for out in (np.empty((H, W), np.uint16), np.empty((H, W + 1), np.uint8), "x"):
+        with pytest.raises(ImageError, match="out"):
+            u(img, out=out)
+    ro = np.empty((H, W), np.uint8)
+    ro.flags.writeable = False
+    with pytest.raises(ImageError, match="writeable"):
+        u(img, out=ro)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"channels": 2}, "channels"), ({"channels": True}, "channels"),
+    ({"dtype": np.int32}, "dtype"), ({"dtype": "complex64"}, "dtype"),
+    ({"framing": "zoom"}, "framing"), ({"border": "wrap"}, "border"),
+    ({"border_value": float("nan")}, "border_value"), ({"border_value": 300}, "border_value"),
+    ({"refine": 3}, "refine"), ({"refine": True}, "refine"), ({"refine": "2"}, "refine"),
+])
+def test_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        Undistorter(calibration("mild"), **kwargs)
+
+
+def test_calibration_path_and_info(device, tmp_path):
+    p = tmp_path / "cal.json"
+    save_calibration(calibration("mild"), p)
+    u = Undistorter(str(p), channels=4, dtype=np.uint16, device=device)
+    img = textured((H, W, 4), np.uint16, seed=3)
+    assert_close_to_reference(u(img), reference_output(u, img), np.uint16)
+    info = u.info()
+    for key in ("device", "refine", "mapping_error", "scale", "framing", "memory_bytes"):
+        assert key in info
+    assert info["memory_bytes"] == 2 * W * H * 4 * 2
+    assert info["refine"] == u.refine and info["framing"] == "same" and info["scale"] == 1.0
+    with pytest.raises(CalibrationError):
+        Undistorter(str(tmp_path / "missing.json"), device=device)
+
+
+def test_no_allocation_per_call(device, monkeypatch):
+    import pyopencl as cl
+
+    u = Undistorter(calibration("mild"), channels=3, device=device)
+    img = textured((H, W, 3), np.uint8)
+    first = u(img)
+    buffers = u._buffers
+    created = []
+    real = cl.Buffer
+
+    def counting(*a, **k):
+        created.append(a)
+        return real(*a, **k)
+
+    monkeypatch.setattr(cl, "Buffer", counting)
+    for _ in range(5):
+        assert np.array_equal(u(img), first)
+    assert created == [] and u._buffers is buffers
+
+
+def test_threads_share_one_engine(device):
+    u = Undistorter(calibration("strong"), channels=3, device=device)
+    imgs = [textured((H, W, 3), np.uint8, seed=s) for s in range(6)]
+    expected = [u(im) for im in imgs]
+    results: dict = {}
+    errors = []
+
+    def work(t):
+        try:
+            for rep in range(4):
+                i = (t + rep) % len(imgs)
+                results[(t, rep)] = (i, u(imgs[i]))
+        except Exception as e:  # pragma: no cover - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    for i, out in results.values():
+        assert np.array_equal(out, expected[i])
+
+
+def test_maps_work_with_cv2(device):
+    cv2 = pytest.importorskip("cv2")
+    u = Undistorter(calibration("mild"), device=device)
+    img = textured((H, W), np.float32, seed=9)
+    mx, my = u.maps()
+    cvout = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    uf = Undistorter(calibration("mild"), dtype=np.float32, device=device)
+    # OpenCV quantises the interpolation weights to 1/32 px: a loose comparison
+    assert np.abs(uf(img) - cvout)[2:-2, 2:-2].max() < 0.1
+
+
+# -------------------------------------------------------------------- context
+def test_list_devices():
+    from unbend.host.context import list_devices
+
+    try:
+        rows = list_devices()
+    except Exception as e:
+        pytest.skip(f"no OpenCL platform: {e}")
+    keys = {"platform", "device", "type", "version", "driver", "compute_units",
+            "global_mem_bytes", "max_alloc_bytes", "max_image_size"}
+    for r in rows:
+        if r.get("device"):
+            assert keys <= set(r)
+            assert r["compute_units"] >= 1 and len(r["max_image_size"]) == 2
+
+
+def test_select_device_forms(device, monkeypatch):
+    import pyopencl as cl
+
+    from unbend.errors import OpenCLError
+    from unbend.host import context as ctxmod
+
+    monkeypatch.delenv("PYOPENCL_CTX", raising=False)
+    pi, di = (int(s) for s in device.split(":"))
+    plat = cl.get_platforms()[pi]
+    dev = plat.get_devices()[di]
+    assert ctxmod.select_device(device) == dev
+    assert ctxmod.select_device(dev) == dev
+    ctx = ctxmod.get_context(device)
+    assert ctxmod.get_context(device) is ctx                    # one shared context per device
+    assert ctxmod.select_device(ctx) == dev
+    q = ctxmod.get_queue(device)
+    assert ctxmod.select_device(q) == dev and ctxmod.get_queue(q) is q
+    if len(plat.get_devices()) == 1:
+        assert ctxmod.select_device(plat.name.upper()) == dev         # substring, any case
+        assert ctxmod.select_device(f"{pi}") == dev
+    if "pocl" in (plat.vendor + plat.name).lower():
+        assert ctxmod.select_device("pocl").platform == plat
+    same_name = [d for p in cl.get_platforms() for d in p.get_devices() if d.name == dev.name]
+    if len(same_name) == 1 and dev.name.lower() not in " ".join(
+            (p.name + p.vendor).lower() for p in cl.get_platforms()):
+        assert ctxmod.select_device(dev.name.strip().lower()) == dev      # a device name
+    monkeypatch.setenv("PYOPENCL_CTX", device)
+    assert ctxmod.select_device(None) == dev
+    monkeypatch.setenv("PYOPENCL_CTX", "no-such-platform-xyz")
+    with pytest.raises(OpenCLError, match="no-such-platform-xyz"):
+        ctxmod.select_device(None)
+    with pytest.raises(OpenCLError, match="out of range"):
+        ctxmod.select_device("99:0")
+    with pytest.raises(OpenCLError, match="expected"):
+        ctxmod.select_device(3.5)
+    # the engine takes a queue as is (e.g. one with profiling)
+    pq = ctxmod.get_queue(device, profiling=True)
+    u = Undistorter(calibration("mild"), device=pq)
+    assert u.queue is pq
+    u(textured((H, W), np.uint8))
+    assert u.last_event.profile.end >= u.last_event.profile.start
+
+
+class _FakePlatform:
+    def __init__(self, name):
+        self.name = name
+        self.vendor = "fake vendor"
+
+    def get_devices(self):
+        import pyopencl as cl
+
+        raise cl.LogicError("clGetDeviceIDs failed: DEVICE_NOT_FOUND")
+
+
+def test_no_platform(monkeypatch):
+    import pyopencl as cl
+
+    from unbend.errors import NoPlatformError
+    from unbend.host import context as ctxmod
+
+    monkeypatch.delenv("PYOPENCL_CTX", raising=False)
+    monkeypatch.setattr(cl, "get_platforms", lambda: [])
+    with pytest.raises(NoPlatformError, match=r"pip install \"unbend\[pocl\]\"") as ei:
+        ctxmod.select_device()
+    assert "pocl-binary-distribution" in str(ei.value) and "pocl-opencl-icd" in str(ei.value)
+    with pytest.raises(NoPlatformError):
+        ctxmod.list_devices()
+
+    def raising():
+        raise cl.LogicError("clGetPlatformIDs failed: PLATFORM_NOT_FOUND_KHR")
+
+    monkeypatch.setattr(cl, "get_platforms", raising)
+    with pytest.raises(NoPlatformError, match="pip install"):
+        Undistorter(calibration("mild"))
+
+
+def test_platform_without_devices(monkeypatch):
+    import pyopencl as cl
+
+    from unbend.errors import NoPlatformError, OpenCLError
+    from unbend.host import context as ctxmod
+
+    monkeypatch.delenv("PYOPENCL_CTX", raising=False)
+    monkeypatch.setattr(cl, "get_platforms", lambda: [_FakePlatform("Empty Platform")])
+    with pytest.raises(OpenCLError, match="Empty Platform") as ei:
+        ctxmod.select_device()
+    assert not isinstance(ei.value, NoPlatformError)
+    with pytest.raises(OpenCLError, match="Empty Platform"):
+        ctxmod.select_device("0:0")
+    with pytest.raises(OpenCLError, match="Empty Platform"):
+        ctxmod.select_device("empty")
+    rows = ctxmod.list_devices()
+    assert rows[0]["device"] is None and rows[0]["platform"] == "Empty Platform"
+
+
+def test_without_pyopencl(monkeypatch):
+    import sys
+
+    from unbend.errors import NoPlatformError
+    from unbend.host import context as ctxmod
+
+    monkeypatch.setitem(sys.modules, "pyopencl", None)
+    with pytest.raises(NoPlatformError, match="pip install"):
+        ctxmod.select_device()

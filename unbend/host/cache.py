@@ -1,0 +1,58 @@
+"""One program cache for the process, keyed on (context, source, sorted build options).
+
+Build once, look kernels up by name.  pyopencl's own disk cache of binaries is
+left on (``PYOPENCL_NO_CACHE`` turns it off), so a second process skips the
+compiler too.  Thread-safe: one lock serialises builds, so a program is
+never built twice for the same key.
+"""
+from __future__ import annotations
+
+import threading
+from importlib import resources
+
+from ..errors import OpenCLError
+from .context import import_cl
+
+__all__ = ["get_program", "kernel_source", "clear"]
+
+_lock = threading.Lock()
+_programs: dict = {}
+_sources: dict = {}
+
+
+def kernel_source(name: str) -> str:
+    """The text of ``unbend/kernels/<name>`` (package data)."""
+    with _lock:
+        src = _sources.get(name)
+        if src is None:
+            src = resources.files("unbend.kernels").joinpath(name).read_text(encoding="utf-8")
+            _sources[name] = src
+        return src
+
+
+def get_program(context, source: str, options=()):
+    """The built ``pyopencl.Program`` of ``source`` with ``options`` on ``context``.
+
+    Raises :class:`OpenCLError` with the build log when the build fails.
+    """
+    cl = import_cl()
+    opts = tuple(sorted(str(o) for o in options))
+    key = (context, source, opts)  # the key keeps the context alive
+    with _lock:
+        prg = _programs.get(key)
+        if prg is not None:
+            return prg
+        try:
+            prg = cl.Program(context, source).build(options=list(opts))
+        except cl.Error as e:
+            raise OpenCLError(f"OpenCL program build failed on "
+                              f"{context.devices[0].name.strip()!r} with options "
+                              f"{' '.join(opts) or '(none)'}:\n{e}") from None
+        _programs[key] = prg
+        return prg
+
+
+def clear() -> None:
+    """Forget every cached program (the disk cache is untouched)."""
+    with _lock:
+        _programs.clear()

@@ -1,0 +1,113 @@
+"""Validated numbers -> OpenCL literal text and ``-D`` build options.
+
+Only numbers reach kernel source, and only through this module: a model's
+coefficients are checked (finite Python/NumPy floats or ints, not bools or
+strings), converted to float32 (a value that overflows float32 is an error),
+and written in a form that parses back to exactly the same float32.  No
+string read from a file is ever put into a program or its options.
+
+Every macro set here has an ``#ifndef`` default in the ``.cl`` file, so each
+kernel file compiles on its own.
+"""
+from __future__ import annotations
+
+import math
+import re
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..errors import CalibrationError
+
+__all__ = ["float_literal", "int_literal", "define", "build_options", "model_defines", "GAIN_CODES"]
+
+#: ``Gain.kind`` -> the value of the ``*_GAIN`` macro in undistort.cl
+GAIN_CODES = {"none": 0, "conic": 1, "zero-order": 2, "first-order": 3, "sine": 4}
+
+_NAME = re.compile(r"^[A-Z_][A-Z0-9_]*$")
+
+
+def _as_float(value: Any, what: str) -> float:
+    if isinstance(value, (bool, np.bool_)) or isinstance(value, (str, bytes)):
+        raise CalibrationError(f"{what}: expected a finite number, got {value!r}")
+    if isinstance(value, (float, int, np.floating, np.integer)):
+        out = float(value)
+    else:
+        raise CalibrationError(f"{what}: expected a finite number, got {value!r}")
+    if not math.isfinite(out):
+        raise CalibrationError(f"{what}: expected a finite number, got {value!r}")
+    return out
+
+
+def float_literal(value: Any, what: str = "value") -> str:
+    """``value`` as an OpenCL float literal that round-trips exactly.
+
+    >>> float_literal(0.1)
+    '1.000000015e-01f'
+
+    Raises :class:`CalibrationError` for NaN, infinities, non-numbers and
+    values outside the float32 range.
+    """
+    v64 = _as_float(value, what)
+    with np.errstate(over="ignore"):
+        v32 = np.float32(v64)
+    if not np.isfinite(v32):
+        raise CalibrationError(f"{what}: {v64!r} overflows float32 (|x| < 3.4e38 is needed)")
+    text = "%.9e" % float(v32)
+    assert np.float32(float(text)) == v32, (text, v32)
+    return text + "f"
+
+
+def int_literal(value: Any, what: str = "value") -> str:
+    """A validated int as decimal text (bools rejected)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise CalibrationError(f"{what}: expected an integer, got {value!r}")
+    v = int(value)
+    if not -2 ** 31 < v < 2 ** 31:
+        raise CalibrationError(f"{what}: {v} does not fit a 32-bit int")
+    return str(v)
+
+
+def define(name: str, value: Any) -> str:
+    """One ``-DNAME=literal`` option: ints as ints, floats as float literals."""
+    if not _NAME.match(name):
+        raise ValueError(f"macro name: expected an upper-case identifier, got {name!r}")
+    if isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_)):
+        return f"-D{name}={int_literal(value, name)}"
+    return f"-D{name}={float_literal(value, name)}"
+
+
+def build_options(defines: Mapping[str, Any], extra=()) -> list[str]:
+    """``-D`` options for ``defines`` (sorted) plus fixed ``extra`` options."""
+    return sorted(define(k, v) for k, v in defines.items()) + list(extra)
+
+
+def model_defines(prefix: str, model) -> dict:
+    """The macros describing a *normalised* :class:`~unbend.calib.model.BrownModel`
+    (centre at 0) for ``undistort.cl``: ``<prefix>_NR``, ``<prefix>_K1..``,
+    ``<prefix>_NT``, ``<prefix>_P1..``, ``<prefix>_GAIN`` and the gain's
+    parameters (``GA, GB, GC, GALPHA`` with alpha reduced to [0, 2 pi),
+    and ``GCA, GSA`` = cos/sin alpha)."""
+    d: dict = {}
+    d[f"{prefix}_NR"] = len(model.radial)
+    for i, k in enumerate(model.radial):
+        d[f"{prefix}_K{i + 1}"] = _as_float(k, f"{prefix.lower()} radial[{i}]")
+    d[f"{prefix}_NT"] = len(model.tangential)
+    for j, p in enumerate(model.tangential):
+        d[f"{prefix}_P{j + 1}"] = _as_float(p, f"{prefix.lower()} tangential[{j}]")
+    g = model.gain
+    d[f"{prefix}_GAIN"] = GAIN_CODES[g.kind]
+    if g.kind != "none":
+        p = g.params
+        alpha = math.fmod(_as_float(p["alpha"], "gain.alpha"), 2.0 * math.pi)
+        if alpha < 0:
+            alpha += 2.0 * math.pi
+        if np.float32(alpha) >= np.float32(2.0 * math.pi):
+            alpha = 0.0
+        d[f"{prefix}_GALPHA"] = alpha
+        d[f"{prefix}_GCA"] = math.cos(alpha)
+        d[f"{prefix}_GSA"] = math.sin(alpha)
+        for name in ("a", "b", "c"):
+            if name in p:
+                d[f"{prefix}_G{name.upper()}"] = _as_float(p[name], f"gain.{name}")
+    return d

@@ -1,0 +1,419 @@
+"""The OpenCL undistortion engine: plan -> compile -> call.
+
+>>> u = Undistorter("camera.json", channels=3)        # doctest: +SKIP
+>>> corrected = u(frame)                              # doctest: +SKIP
+
+* **plan** (``__init__``): validate the metadata (channels, dtype, framing,
+  border, refine), load the calibration, take the inverse model valid for the
+  framing (``Calibration.inverse_for``) and its scale;
+* **compile**: build (or fetch from the program cache) the kernel
+  specialised for this model, dtype, channel count, border and refinement;
+  with ``refine="auto"`` measure the kernel's own source positions against
+  the exact float64 inverse and keep the fewest Newton steps that are good
+  enough;
+* **call** (``__call__``): copy the image in, launch, copy the result out.
+  Device buffers are allocated at the first call and reused afterwards.
+
+Pixel convention: pixel centres at integer coordinates, (0, 0) the centre of
+the top-left pixel (as OpenCV).  Output pixel ``q`` shows the undistorted
+position ``p = c + (q - c) / scale`` (``c`` the forward model's centre); its
+value is the bilinear sample (thesis Eq 2-2) of the input at the distorted
+position ``inverse(p)`` (thesis ch. 5), refined by 0-2 Newton steps on the
+forward model.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from os import PathLike
+
+import numpy as np
+
+from .._validate import fail, finite_float, one_of
+from ..calib.calfile import Calibration, load_calibration
+from ..calib.inverse import FRAMINGS, framing_scale, refine_newton
+from ..calib.model import BrownModel
+from ..calib.reference import invert, output_positions
+from ..errors import CalibrationError, ImageError, OpenCLError
+from . import codegen
+from .cache import get_program, kernel_source
+from .context import import_cl, resolve, shares_host_memory
+
+__all__ = ["Undistorter", "DTYPES", "BORDERS", "MAX_REFINE", "REFINE_TOLERANCE_PX"]
+
+log = logging.getLogger(__name__)
+
+#: supported pixel types -> the DTYPE macro of undistort.cl
+DTYPES = {np.dtype(np.uint8): 0, np.dtype(np.uint16): 1, np.dtype(np.float32): 2}
+BORDERS = {"constant": 0, "replicate": 1}
+CHANNELS = (1, 3, 4)
+MAX_REFINE = 2
+#: ``refine="auto"`` keeps the fewest steps whose worst-case error is below this (pixels)
+REFINE_TOLERANCE_PX = 0.01
+#: frames up to this many pixels are checked at every pixel, larger ones on a stride
+FULL_CHECK_PIXELS = 4 * 1024 * 1024
+MAX_TERMS = 9
+#: output pixels per work item along x, and the work-group width
+PX_PER_ITEM = 1
+LOCAL_X = 64
+
+_SOURCE = "undistort.cl"
+_auto_lock = threading.Lock()
+_auto_cache: dict = {}       # (device, models, size, scale) -> (refine, mapping_error)
+_ref_cache: dict = {}        # (forward, size, scale, stride) -> (rx, ry, ok)
+
+
+def _model_key(m: BrownModel) -> str:
+    return repr(m.to_dict())
+
+
+def _check_stride(size) -> int:
+    w, h = size
+    n = w * h
+    return 1 if n <= FULL_CHECK_PIXELS else int(math.ceil(math.sqrt(n / FULL_CHECK_PIXELS)))
+
+
+def _reference(forward: BrownModel, size, scale: float, stride: int):
+    """Exact float64 (Newton) source positions on the strided output frame."""
+    key = (_model_key(forward), tuple(size), float(scale), stride)
+    with _auto_lock:
+        hit = _ref_cache.get(key)
+    if hit is not None:
+        return hit
+    px, py = output_positions(size, forward.centre, scale)
+    px, py = px[::stride, ::stride], py[::stride, ::stride]
+    res = invert(forward, px, py)
+    hit = (res.x, res.y, res.converged)
+    with _auto_lock:
+        if len(_ref_cache) > 8:
+            _ref_cache.clear()
+        _ref_cache[key] = hit
+    return hit
+
+
+class Undistorter:
+    """Undistort images of one camera on an OpenCL device.
+
+    Parameters
+    ----------
+    calibration : a :class:`~unbend.calib.calfile.Calibration` or the path of
+        a calibration file (``unbend-calibration/1``).
+    channels : 1, 3 or 4 (interleaved HxWxC; 1 accepts HxW and HxWx1).
+    dtype : ``uint8``, ``uint16`` or ``float32``.  Integer outputs are
+        rounded to nearest (``floor(v + 0.5)``) and saturated; float32 is plain.
+    framing : ``same``, ``fit`` or ``fill`` (see :mod:`unbend.calib.inverse`).
+        The inverse model is the one fitted for that framing (refitted when
+        the calibration's own inverse serves another one).
+    border : ``constant`` (taps outside the image take ``border_value``) or
+        ``replicate`` (taps are clamped to the nearest edge pixel).
+    border_value : a finite number, within the dtype's range for integer types.
+    refine : ``"auto"`` or 0, 1, 2 Newton steps on the forward model after
+        the closed-form inverse.  ``"auto"`` builds the kernel with 0, then 1,
+        then 2 steps and keeps the first whose source positions, computed by
+        the kernel itself (:meth:`maps`), are within 0.01 px (worst case) of
+        the exact float64 inverse (``reference.invert``) over the output
+        frame -- every pixel for frames up to 4 MP (4 * 1024**2), every
+        ``stride``-th row and column beyond; if even 2 steps miss it uses 2
+        and logs a warning.  With an explicit count the same figure is
+        measured lazily, on first access of :attr:`mapping_error`.
+    device : ``None`` (``PYOPENCL_CTX`` or the default device), a string
+        (``"0:0"``, ``"pocl"``, ``"nvidia"``) or a pyopencl Device, Context
+        or CommandQueue (a queue is used as is, e.g. one with profiling).
+
+    Attributes
+    ----------
+    scale : the framing scale.
+    refine : the Newton steps the kernel does.
+    mapping_error : ``{"rms_px", "max_px", "pixels", "stride", "refine",
+        "unconverged"}``: RMS and worst-case Euclidean distance (source pixels)
+        between the kernel's source positions and the exact inverse, over
+        ``pixels`` output pixels (``unconverged`` pixels where the exact
+        inverse does not exist are left out).
+    last_event : the ``pyopencl.Event`` of the last kernel launch (for
+        profiling on a queue created with profiling enabled).
+
+    One instance may be shared by threads: launches and copies are serialised
+    by a lock.  Device buffers are allocated on the first call and reused.
+    """
+
+    def __init__(self, calibration, channels: int = 1, dtype=np.uint8, framing: str = "same",
+                 border: str = "constant", border_value: float = 0.0, refine="auto",
+                 device=None):
+        # ------------------------------------------------------------ plan
+        if isinstance(calibration, (str, PathLike)):
+            calibration = load_calibration(calibration)
+        if not isinstance(calibration, Calibration):
+            fail("calibration", "a Calibration or the path of a calibration file", calibration)
+        if isinstance(channels, bool) or channels not in CHANNELS:
+            fail("channels", "1, 3 or 4", channels)
+        try:
+            dt = np.dtype(dtype)
+        except TypeError:
+            fail("dtype", "uint8, uint16 or float32", dtype)
+        if dt not in DTYPES:
+            fail("dtype", "uint8, uint16 or float32", dt.name)
+        one_of(framing, FRAMINGS, "framing")
+        one_of(border, BORDERS, "border")
+        bv = finite_float(border_value, "border_value")
+        if dt.kind == "u":
+            info = np.iinfo(dt)
+            if not info.min <= bv <= info.max:
+                fail("border_value", f"a value in [{info.min}, {info.max}] for {dt.name}", border_value)
+        if refine != "auto" and (isinstance(refine, bool) or refine not in range(MAX_REFINE + 1)):
+            fail("refine", "'auto', 0, 1 or 2", refine)
+
+        self.calibration = calibration
+        self.channels = int(channels)
+        self.dtype = dt
+        self.framing = framing
+        self.border = border
+        self.border_value = bv
+        self.size = tuple(int(s) for s in calibration.image_size)   # (W, H)
+        self.forward = calibration.forward
+        self.inverse, domain = calibration.inverse_for(framing)
+        scale = domain.get("scale") if isinstance(domain, dict) else None
+        if scale is None:
+            scale = framing_scale(self.forward, self.size, framing)
+        self.scale = float(scale)
+        for name, m in (("forward", self.forward), ("inverse", self.inverse)):
+            if len(m.radial) > MAX_TERMS or len(m.tangential) > MAX_TERMS:
+                raise CalibrationError(f"{name} model: at most {MAX_TERMS} radial and "
+                                       f"{MAX_TERMS} tangential terms are supported")
+        w, h = self.size
+        #: the normalising length L (half the frame diagonal), pixels
+        self.length = 0.5 * math.hypot(w, h)
+        self._base_defines = self._geometry_defines()
+
+        # --------------------------------------------------------- compile
+        cl = import_cl()
+        self._cl = cl
+        self.context, self.queue = resolve(device)
+        self.device = self.queue.device
+        self._lock = threading.Lock()
+        self._mapping_error = None
+        self._buffers = None
+        self.last_event = None
+        self.zero_copy = shares_host_memory(self.device)
+        if refine == "auto":
+            self.refine, self._mapping_error = self._auto_refine()
+        else:
+            self.refine = int(refine)
+        self._program = self._build(self.refine)
+        kname = "undistort_%s_c%d" % ({0: "u8", 1: "u16", 2: "f32"}[DTYPES[dt]], self.channels)
+        self._knl = cl.Kernel(self._program, kname)
+        self._maps_knl = cl.Kernel(self._program, "maps")
+
+    # ------------------------------------------------------------ compile
+    def _geometry_defines(self) -> dict:
+        w, h = self.size
+        L = self.length
+        s = self.scale
+        cx, cy = self.forward.centre
+        cix, ciy = int(round(cx)), int(round(cy))
+        icx, icy = self.inverse.centre
+        d = {
+            "CXI": cix, "CYI": ciy, "CXF": cx - cix, "CYF": cy - ciy,
+            "LEN": L, "INV_SL": 1.0 / (s * L),
+            "HAS_SCALE": int(s != 1.0), "SM1": 1.0 / s - 1.0,
+            "DCX": (cx - icx) / L, "DCY": (cy - icy) / L,
+            "DTYPE": DTYPES[self.dtype], "CHANNELS": self.channels,
+            "BORDER": BORDERS[self.border], "BORDER_VALUE": self.border_value,
+            "PX_PER_ITEM": PX_PER_ITEM,
+        }
+        d.update(codegen.model_defines("INV", self.inverse.normalised(L)))
+        d.update(codegen.model_defines("FWD", self.forward.normalised(L)))
+        return d
+
+    def _build(self, refine: int):
+        defines = dict(self._base_defines, REFINE=int(refine))
+        return get_program(self.context, kernel_source(_SOURCE), codegen.build_options(defines))
+
+    def _auto_key(self):
+        return (self.device.int_ptr, _model_key(self.forward), _model_key(self.inverse),
+                self.size, self.scale, _check_stride(self.size))
+
+    def _auto_refine(self):
+        key = self._auto_key()
+        with _auto_lock:
+            hit = _auto_cache.get(key)
+        if hit is not None:
+            return hit[0], dict(hit[1])
+        best = None
+        for r in range(MAX_REFINE + 1):
+            err = self._measure(self._build(r), r)
+            best = (r, err)
+            if err["max_px"] <= REFINE_TOLERANCE_PX:
+                break
+        else:
+            log.warning("refine='auto': even %d Newton steps leave a worst-case mapping error of "
+                        "%.3g px (> %g px) over the output frame; using %d", MAX_REFINE,
+                        best[1]["max_px"], REFINE_TOLERANCE_PX, MAX_REFINE)
+        with _auto_lock:
+            _auto_cache[key] = (best[0], dict(best[1]))
+        return best
+
+    def _measure(self, program, refine: int) -> dict:
+        """Kernel source positions of ``program`` vs the exact float64 inverse."""
+        stride = _check_stride(self.size)
+        rx, ry, ok = _reference(self.forward, self.size, self.scale, stride)
+        mx, my = self._run_maps(self._cl.Kernel(program, "maps"))
+        mx = mx[::stride, ::stride].astype(np.float64)
+        my = my[::stride, ::stride].astype(np.float64)
+        e = np.hypot(mx - rx, my - ry)[ok]
+        if e.size == 0:
+            raise CalibrationError("the forward model cannot be inverted anywhere on the output frame")
+        return {"rms_px": float(np.sqrt(np.mean(e * e))), "max_px": float(e.max()),
+                "pixels": int(e.size), "stride": stride, "refine": int(refine),
+                "unconverged": int(ok.size - np.count_nonzero(ok))}
+
+    @property
+    def mapping_error(self) -> dict:
+        """Worst-case / RMS error of the kernel's source positions (see the class doc)."""
+        if self._mapping_error is None:
+            err = self._measure(self._program, self.refine)
+            with self._lock:
+                self._mapping_error = err
+        return dict(self._mapping_error)
+
+    # ----------------------------------------------------------------- call
+    def _run_maps(self, knl):
+        cl = self._cl
+        w, h = self.size
+        mf = cl.mem_flags
+        map_x = np.empty((h, w), np.float32)
+        map_y = np.empty((h, w), np.float32)
+        mx_g = cl.Buffer(self.context, mf.WRITE_ONLY, map_x.nbytes)
+        my_g = cl.Buffer(self.context, mf.WRITE_ONLY, map_y.nbytes)
+        lx = LOCAL_X
+        gsize = ((w + lx - 1) // lx * lx, h)
+        with self._lock:
+            knl.set_args(mx_g, my_g, np.int32(w), np.int32(h))
+            cl.enqueue_nd_range_kernel(self.queue, knl, gsize, (lx, 1))
+            cl.enqueue_copy(self.queue, map_x, mx_g)
+            cl.enqueue_copy(self.queue, map_y, my_g)
+            self.queue.finish()
+        mx_g.release()
+        my_g.release()
+        return map_x, map_y
+
+    def maps(self):
+        """``(map_x, map_y)``: float32 HxW source positions, exactly those the
+        undistort kernel samples (the same OpenCL function computes them).
+        Usable with ``cv2.remap``.  Allocates temporary device buffers."""
+        return self._run_maps(self._maps_knl)
+
+    @property
+    def shape(self) -> tuple:
+        """The image shape this engine takes: ``(H, W)`` or ``(H, W, C)``."""
+        w, h = self.size
+        return (h, w) if self.channels == 1 else (h, w, self.channels)
+
+    def _expected(self) -> str:
+        return f"{self.dtype.name} HxW" + ("" if self.channels == 1 else f"x{self.channels}")
+
+    def _check_image(self, image) -> np.ndarray:
+        if not isinstance(image, np.ndarray):
+            raise ImageError(f"image: expected a numpy array ({self._expected()}), "
+                             f"got {type(image).__name__}")
+        c = self.channels
+        shape_ok = (image.ndim == 3 and image.shape[2] == c) or (c == 1 and image.ndim == 2)
+        if image.dtype != self.dtype or not shape_ok:
+            raise ImageError(f"image: expected {self._expected()}, got {image.dtype.name} "
+                             f"{tuple(image.shape)}")
+        w, h = self.size
+        if image.shape[:2] != (h, w):
+            raise ImageError(f"image: expected size {w}x{h} (W x H, from the calibration), got "
+                             f"{image.shape[1]}x{image.shape[0]}")
+        return image
+
+    def _alloc(self):
+        """Device buffers (and, on host-memory devices, their mapped views): once."""
+        cl = self._cl
+        mf = cl.mem_flags
+        w, h = self.size
+        nbytes = w * h * self.channels * self.dtype.itemsize
+        flags_in, flags_out = mf.READ_ONLY, mf.WRITE_ONLY
+        if self.zero_copy:
+            flags_in |= mf.ALLOC_HOST_PTR
+            flags_out |= mf.ALLOC_HOST_PTR
+        src_g = cl.Buffer(self.context, flags_in, nbytes)
+        dst_g = cl.Buffer(self.context, flags_out, nbytes)
+        self._knl.set_args(src_g, dst_g, np.int32(w), np.int32(h))
+        self._buffers = (src_g, dst_g)
+        self._buffer_bytes = 2 * nbytes
+
+    def __call__(self, image, out=None):
+        """Undistort ``image`` (HxW / HxWx1 for one channel, HxWxC otherwise,
+        of this engine's dtype and the calibration's size).  Non-contiguous and
+        read-only arrays are fine.  Returns a new array of the input's shape,
+        or writes ``out`` (same shape and dtype, writeable) and returns it."""
+        image = self._check_image(image)
+        if out is not None:
+            if not isinstance(out, np.ndarray) or out.dtype != self.dtype or out.shape != image.shape:
+                raise ImageError(f"out: expected {self.dtype.name} {tuple(image.shape)}, got "
+                                 + (f"{out.dtype.name} {tuple(out.shape)}" if isinstance(out, np.ndarray)
+                                    else type(out).__name__))
+            if not out.flags.writeable:
+                raise ImageError("out: expected a writeable array, got a read-only one")
+        else:
+            out = np.empty(image.shape, self.dtype)
+        cl = self._cl
+        w, h = self.size
+        lx = LOCAL_X
+        gx = (w + PX_PER_ITEM - 1) // PX_PER_ITEM
+        gsize = ((gx + lx - 1) // lx * lx, h)
+        with self._lock:
+            if self._buffers is None:
+                self._alloc()
+            src_g, dst_g = self._buffers
+            q = self.queue
+            if self.zero_copy:
+                m, _ = cl.enqueue_map_buffer(q, src_g, cl.map_flags.WRITE_INVALIDATE_REGION, 0,
+                                             image.shape, self.dtype)
+                try:
+                    np.copyto(m, image)
+                finally:
+                    m.base.release(q)
+            else:
+                cl.enqueue_copy(q, src_g, np.ascontiguousarray(image))
+            self.last_event = cl.enqueue_nd_range_kernel(q, self._knl, gsize, (lx, 1))
+            if self.zero_copy:
+                m, _ = cl.enqueue_map_buffer(q, dst_g, cl.map_flags.READ, 0, image.shape,
+                                             self.dtype, wait_for=[self.last_event])
+                try:
+                    np.copyto(out, m)
+                finally:
+                    m.base.release(q)
+            elif out.flags.c_contiguous:
+                cl.enqueue_copy(q, out, dst_g)
+            else:
+                tmp = np.empty(image.shape, self.dtype)
+                cl.enqueue_copy(q, tmp, dst_g)
+                np.copyto(out, tmp)
+            q.finish()
+        return out
+
+    # ----------------------------------------------------------------- info
+    def info(self) -> dict:
+        """A summary for logs and ``unbend info``."""
+        return {
+            "device": self.device.name.strip(),
+            "platform": self.device.platform.name.strip(),
+            "image_size": list(self.size),
+            "channels": self.channels,
+            "dtype": self.dtype.name,
+            "framing": self.framing,
+            "scale": self.scale,
+            "border": self.border,
+            "border_value": self.border_value,
+            "refine": self.refine,
+            "mapping_error": self.mapping_error,
+            "zero_copy": self.zero_copy,
+            "memory_bytes": int(getattr(self, "_buffer_bytes", 0)),
+        }
+
+    def __repr__(self) -> str:
+        w, h = self.size
+        return (f"Undistorter({w}x{h}, channels={self.channels}, dtype={self.dtype.name}, "
+                f"framing={self.framing!r}, refine={self.refine}, device={self.device.name.strip()!r})")

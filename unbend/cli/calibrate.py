@@ -56,6 +56,9 @@ def add_parser(sub, verb):
                    help="--inverse auto: max mapping error over the frame, px (default 0.01)")
     p.add_argument("--holdout", type=int, default=0, metavar="K",
                    help="keep every K-th image (or line) out of the fit and report its straightness")
+    p.add_argument("--no-corner-refine", dest="corner_refine", action="store_false",
+                   help="skip the cornerSubPix refinement of the chessboard detector's corners "
+                        "(default: refine; it lowers held-out straightness on tilted views)")
     p.add_argument("--skip-other-sizes", action="store_true",
                    help="skip images whose size differs from the first (default: error)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -91,7 +94,8 @@ def run(args) -> int:
 
         prog = Progress(len(inputs), "detect", quiet=args.quiet or args.json)
         det = detect_images(inputs, args.pattern, progress=lambda i, n, p: prog.update(),
-                            on_size_mismatch="skip" if args.skip_other_sizes else "error")
+                            on_size_mismatch="skip" if args.skip_other_sizes else "error",
+                            refine=args.corner_refine)
         prog.close()
         size = det.image_size
         from ..calib.detect import corners_to_lines

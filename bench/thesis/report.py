@@ -451,6 +451,20 @@ def main(path):
                  "in parentheses the thesis' seconds per fit (its total / 160 fits).\n")
         L.append(table_time(s["h1"][meas], T45 if meas == "rms" else T47) + "\n")
         L.append(f"![h1 {meas}]({pics[meas]})\n")
+    lm_p = os.path.join(ROOT, "bench", "results", "thesis_lm_hessian_step.json")
+    if os.path.exists(lm_p):
+        lm = json.load(open(lm_p))
+        L.append("### Side check: LM with the thesis' 1e-8 step for its Hessian\n")
+        L.append("`bench/thesis/lm_hessian_step.py`: LM (scalar mode) on all four positions, max 60 "
+                 "iterations, Hessian central-difference step 1e-4 (unbend's default) against 1e-8 "
+                 "(the thesis' gradient step, §4.2). Final RMS straightness, px:\n")
+        L.append("| camera | model | step 1e-4 | step 1e-8 |\n|---|---|---|---|")
+        for c in sorted({r["camera"] for r in lm}):
+            for m in [x for x in MODELS if any(r["model"] == x for r in lm)]:
+                v = {r["hess_delta"]: r for r in lm if r["camera"] == c and r["model"] == m}
+                L.append(f"| {c} | {m} | " + " | ".join(
+                    f"{v[h]['fun']:.4f} ({v[h]['iterations']} it.)" if h in v else "-" for h in (1e-4, 1e-8)) + " |")
+        L.append("")
     if data["h2"]:
         L.append("## Hypothesis 2: the inverse as a Brown model (ch. 5)\n")
         L.append("Data: per camera and model, the best of the four thesis optimisers (lowest RMS on all "

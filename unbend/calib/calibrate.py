@@ -452,6 +452,10 @@ def calibrate_lines(lines: LineSet, image_size, model: str = "R3P2", gain: str =
         "parameters": ff.parameters,
         "straightness": {"train": {"before": straight(lines, None), "after": straight(lines, ff.model)}},
     }
+    # per-line RMS (source px, same definitions as "before"/"after"), for reports
+    fit["straightness"]["train"]["per_line_before"] = straightness(lines.lines)["per_line_rms"]
+    fit["straightness"]["train"]["per_line_after"] = straightness(
+        lines.corrected_lines(ff.model), lines.lines)["per_line_rms"]
     if holdout is not None and holdout.n_lines:
         fit["straightness"]["holdout"] = {"before": straight(holdout, None),
                                           "after": straight(holdout, ff.model)}

@@ -1,0 +1,130 @@
+"""``unbend correct``: undistort image files into an output directory."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from ._common import Progress, add_device_option, print_json
+
+
+def _refine(s: str):
+    if s == "auto":
+        return s
+    if s in ("0", "1", "2"):
+        return int(s)
+    raise argparse.ArgumentTypeError(f"expected auto, 0, 1 or 2, got {s!r}")
+
+
+def _positive_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}")
+    return v
+
+
+def _quality(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        v = -1
+    if not 0 <= v <= 100:
+        raise argparse.ArgumentTypeError(f"expected an integer 0..100, got {s!r}")
+    return v
+
+
+def add_parser(sub, verb):
+    p = sub.add_parser(
+        verb, help="undistort image files into an output directory",
+        description="Undistort images (PNG, JPEG, TIFF, ...) with a calibration file. The output "
+                    "directory mirrors the input tree; each output keeps its input's format, bit "
+                    "depth and channels. Outputs are written atomically (temporary file + rename), "
+                    "inputs are never overwritten, and --skip-existing resumes an interrupted run. "
+                    "Exit code 0: all done; 1: some files failed (listed); 2: bad usage or "
+                    "calibration; 130: interrupted (nothing partial left).")
+    p.add_argument("images", nargs="+", help="image files, directories or globs")
+    p.add_argument("-c", "--calibration", required=True, metavar="CAL.json", help="calibration file")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="output directory")
+    p.add_argument("--framing", default="same", choices=("same", "fit", "fill"),
+                   help="output framing (default %(default)s)")
+    p.add_argument("--border", default="constant", choices=("constant", "replicate"),
+                   help="samples outside the input: constant value or nearest edge (default %(default)s)")
+    p.add_argument("--border-value", type=float, default=0.0, metavar="V",
+                   help="value of --border constant (default 0)")
+    p.add_argument("--refine", type=_refine, default="auto", metavar="auto|0|1|2",
+                   help="Newton steps after the closed-form inverse (default auto: the fewest "
+                        "within 0.01 px)")
+    add_device_option(p)
+    p.add_argument("-r", "--recursive", action="store_true", help="descend into directories")
+    p.add_argument("-j", "--jobs", type=_positive_int, default=None, metavar="N",
+                   help="decode/encode threads (default: the CPU count)")
+    p.add_argument("--jpeg-quality", type=_quality, default=95, metavar="Q",
+                   help="JPEG output quality 0..100 (default %(default)s)")
+    p.add_argument("--skip-existing", action="store_true",
+                   help="leave outputs that already exist (resume an interrupted run)")
+    p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..workflows.batch import BatchInterrupted, correct_files
+
+    _quiet_opencv()
+    bar = None
+    t_run = time.perf_counter()
+
+    def progress(result, done, total):
+        nonlocal bar
+        if bar is None:
+            bar = Progress(total, "correct", quiet=args.quiet or args.json)
+            bar.t0 = t_run   # the rate includes the first file (and its kernel build)
+        bar.update(1, note="" if result.status != "failed" else f"failed: {result.path}")
+
+    interrupted = False
+    try:
+        rep = correct_files(args.images, args.calibration, args.output, framing=args.framing,
+                            border=args.border, border_value=args.border_value,
+                            refine=args.refine, jobs=args.jobs, skip_existing=args.skip_existing,
+                            jpeg_quality=args.jpeg_quality, recursive=args.recursive,
+                            progress=progress, device=args.device)
+    except BatchInterrupted as e:
+        rep = e.report
+        interrupted = True
+    finally:
+        if bar is not None:
+            bar.close()
+    if args.json:
+        print_json(rep.to_dict())
+    else:
+        for r in rep.failed:
+            print(f"{r.path}: {r.reason}", file=sys.stderr)
+        if not args.quiet:
+            parts = [f"corrected {len(rep.ok)}"]
+            if rep.skipped:
+                parts.append(f"skipped {len(rep.skipped)} (already done)")
+            if rep.failed:
+                parts.append(f"failed {len(rep.failed)}")
+            if rep.cancelled:
+                parts.append(f"not done {len(rep.cancelled)}")
+            print(", ".join(parts) + f" in {rep.seconds:.2f} s ({rep.images_per_s:.3g} images/s, "
+                  f"{rep.megapixels_per_s:.3g} MP/s) -> {rep.outdir}")
+    if interrupted:
+        print("unbend correct: interrupted; outputs written so far are complete, no temporary "
+              "files left (rerun with --skip-existing to resume)", file=sys.stderr)
+        return 130
+    return 1 if rep.failed else 0
+
+
+def _quiet_opencv() -> None:
+    """Bad files are reported with their reason; OpenCV's own decoder
+    chatter on stderr would only duplicate it."""
+    try:
+        import cv2
+
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    except Exception:  # pragma: no cover - older OpenCV without the logging API
+        pass

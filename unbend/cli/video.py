@@ -1,0 +1,131 @@
+"""``unbend video``: undistort a video file, camera or stream."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ._common import Progress, add_device_option, print_json
+from .correct import _positive_int, _quiet_opencv, _refine
+
+
+def _positive_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        v = -1.0
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {s!r}")
+    return v
+
+
+def _seconds(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        v = -1.0
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected seconds >= 0, got {s!r}")
+    return v
+
+
+def add_parser(sub, verb):
+    p = sub.add_parser(
+        verb, help="undistort a video file, camera or stream",
+        description="Undistort a video: decode, correct on the OpenCL device and encode run "
+                    "concurrently. INPUT is a file, a camera index (0) or a URL (rtsp://, "
+                    "http://) OpenCV can open. Without -o it only counts (a benchmark). "
+                    "Exit code 0: done; 1: the stream stalled or failed (what was written is "
+                    "kept and playable); 2: bad usage, input or output; 130: interrupted.")
+    p.add_argument("input", help="video file, camera index or URL")
+    p.add_argument("-o", "--output", default=None, metavar="OUT",
+                   help="output video (container from the extension); omit to benchmark")
+    p.add_argument("-c", "--calibration", required=True, metavar="CAL.json", help="calibration file")
+    p.add_argument("--codec", default="mp4v", metavar="FOURCC",
+                   help="output codec fourcc (default %(default)s; MJPG for .avi, FFV1 lossless)")
+    p.add_argument("--fps", type=_positive_float, default=None,
+                   help="output frame rate (default: the input's)")
+    p.add_argument("--framing", default="same", choices=("same", "fit", "fill"),
+                   help="output framing (default %(default)s)")
+    p.add_argument("--border", default="constant", choices=("constant", "replicate"),
+                   help="samples outside the input (default %(default)s)")
+    p.add_argument("--border-value", type=float, default=0.0, metavar="V",
+                   help="value of --border constant (default 0)")
+    p.add_argument("--refine", type=_refine, default="auto", metavar="auto|0|1|2",
+                   help="Newton steps after the closed-form inverse (default auto)")
+    add_device_option(p)
+    p.add_argument("--max-frames", type=_positive_int, default=None, metavar="N",
+                   help="stop after N frames")
+    p.add_argument("--read-timeout", type=_seconds, default=10.0, metavar="S",
+                   help="seconds without a frame that count as a stalled source (default 10; 0: "
+                        "wait forever)")
+    p.add_argument("--baseline", action="store_true",
+                   help="first run the same clip without correction (decode + encode alone) and "
+                        "report the wall-time ratio")
+    p.add_argument("--json", action="store_true", help="print a machine-readable report")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..errors import UnbendError
+    from ..workflows.video import VideoInterrupted, correct_video
+
+    _quiet_opencv()
+    quiet = args.quiet or args.json
+    bar = None
+
+    def progress(done, total):
+        nonlocal bar
+        if bar is None:
+            bar = Progress(total, "video", quiet=quiet, every=100)
+        bar.update(1)
+
+    interrupted = False
+    try:
+        try:
+            rep = correct_video(args.input, args.calibration, args.output, codec=args.codec,
+                                fps=args.fps, framing=args.framing, border=args.border,
+                                border_value=args.border_value, refine=args.refine,
+                                device=args.device, max_frames=args.max_frames,
+                                read_timeout=args.read_timeout or None, baseline=args.baseline,
+                                progress=progress)
+        except ValueError as e:   # an option the engine or the workflow rejects: usage
+            if isinstance(e, UnbendError):
+                raise
+            raise UnbendError(str(e)) from None
+    except VideoInterrupted as e:
+        rep = e.report
+        interrupted = True
+    finally:
+        if bar is not None:
+            bar.close()
+    if args.json:
+        print_json(rep.to_dict())
+    else:
+        _print(rep, args.quiet)
+    if interrupted:
+        print("unbend video: interrupted; the output holds the frames written so far and is "
+              "playable", file=sys.stderr)
+        return 130
+    return 0 if rep.stopped in ("end", "max-frames") else 1
+
+
+def _print(rep, quiet: bool) -> None:
+    for w in rep.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if rep.message and rep.stopped not in ("end", "max-frames"):
+        print(f"unbend video: {rep.message}", file=sys.stderr)
+    if quiet:
+        return
+    dest = f"-> {rep.output}" if rep.output_written else "(no output)"
+    print(f"{rep.frames} frames {rep.width}x{rep.height}, {rep.dropped} dropped, "
+          f"{rep.seconds:.2f} s, {rep.fps:.1f} fps {dest}")
+    for name, s in rep.stages.items():
+        if s["frames"]:
+            print(f"  {name:8s} {s['total_s']:7.3f} s total, median {s['median_ms']:.2f} ms/frame")
+    if rep.baseline:
+        b = rep.baseline
+        line = f"  baseline (decode+encode alone): {b['seconds']:.2f} s, {b['fps']:.1f} fps"
+        if rep.ratio:
+            line += f"; with correction / without = {rep.ratio:.3f}"
+        print(line)

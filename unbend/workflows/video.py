@@ -1,0 +1,597 @@
+"""Video correction: decode, undistort and encode concurrently.
+
+Three stages run at once, joined by bounded queues (``queue.Queue(maxsize=k)``)::
+
+    reader thread  --q_in-->  corrector (calling thread)  --q_out-->  writer thread
+    cv2.VideoCapture          Undistorter(frame, out=...)              cv2.VideoWriter
+
+Frames live in two small rings of preallocated arrays: the reader decodes
+into a free input frame (``cap.read(frame)`` reuses it), the corrector writes
+into a free output frame (the engine's ``out=``; its device buffers are
+allocated once), and each frame goes back to its ring when the next stage is
+done with it, so a long video allocates nothing per frame.
+
+Sources: a file, a camera index (``"0"``) or a URL (``rtsp://``, ``http://``)
+that ``cv2.VideoCapture`` opens.  Output: a file through ``cv2.VideoWriter``
+(container from the extension, codec from ``codec``, frame rate from the
+source unless ``fps``), or ``None`` for a benchmark that only counts.
+
+Robustness:
+
+* a frame the reader fails to decode mid-stream is counted in ``dropped``
+  (the reader retries; failures that run into the end of the stream are the
+  end, not drops); a corrected frame of the wrong size or type is dropped too;
+* a source that delivers nothing for ``read_timeout`` seconds is a stall:
+  the run stops there with ``stopped="stalled"`` and a message (for URLs the
+  same timeout is also handed to FFmpeg's open/read);
+* the output is written to a temporary file next to it and renamed into
+  place after ``VideoWriter.release()`` (always, in ``finally``), so what was
+  written is playable and a previous file of that name survives until then;
+  if no frame was written, nothing is left;
+* Ctrl-C stops reading, drains the frames already corrected into the writer,
+  releases it, renames it into place and raises :class:`VideoInterrupted`
+  (a ``KeyboardInterrupt``) carrying the report.
+
+``baseline=True`` first runs the same clip through the same pipeline without
+the correction (decode + encode alone, to a temporary output that is then
+deleted) and reports ``ratio`` = corrected wall time / baseline wall time, for
+the "correction adds at most 10 % to decode + encode" target.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import queue
+import re
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..errors import UnbendError
+from .batch import TEMP_SUFFIX, OutputError, _file_mode
+
+__all__ = ["VideoError", "VideoInterrupted", "VideoReport", "open_source", "correct_video"]
+
+log = logging.getLogger(__name__)
+
+#: consecutive failed reads that end a stream (files / live sources); a
+#: successful read after fewer counts them as dropped frames
+FILE_RETRIES = 3
+LIVE_RETRIES = 30
+DEFAULT_FPS = 30.0
+_END = object()
+
+
+class VideoError(UnbendError, RuntimeError):
+    """A video source cannot be opened or used."""
+
+
+class VideoInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`correct_video`; ``.report`` holds what was done
+    (the output, if any frame was written, is complete and playable)."""
+
+    def __init__(self, report: "VideoReport"):
+        super().__init__("interrupted")
+        self.report = report
+
+
+@dataclass
+class VideoReport:
+    """The outcome of :func:`correct_video`.
+
+    ``frames``: frames corrected (and written, with an output); ``dropped``:
+    frames lost (decode failures mid-stream, frames of the wrong size);
+    ``seconds``: wall time of the pipeline (first read to last write);
+    ``fps``: ``frames / seconds``; ``stages``: per stage (``decode``,
+    ``correct``, ``encode``) ``{"total_s", "median_ms", "frames"}`` -- the
+    median over frames of each frame's time in that stage; ``stopped``:
+    ``"end"``, ``"max-frames"``, ``"stalled"``, ``"interrupted"`` or
+    ``"error"`` (``message`` says more); ``baseline``: the same figures for
+    decode + encode alone (``baseline=True``) and ``ratio`` = ``seconds /
+    baseline["seconds"]``.
+    """
+
+    source: str
+    output: str | None = None
+    output_written: bool = False
+    codec: str | None = None
+    width: int = 0
+    height: int = 0
+    fps_in: float | None = None
+    fps_out: float | None = None
+    expected_frames: int | None = None
+    frames: int = 0
+    dropped: int = 0
+    seconds: float = 0.0
+    fps: float = 0.0
+    stages: dict = field(default_factory=dict)
+    stopped: str = "end"
+    message: str | None = None
+    warnings: list = field(default_factory=list)
+    baseline: dict | None = None
+    ratio: float | None = None
+    device: str | None = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# ------------------------------------------------------------------ sources
+def _source_kind(source) -> str:
+    s = str(source)
+    if isinstance(source, int) or s.isdigit():
+        return "camera"
+    if re.match(r"^[A-Za-z][A-Za-z0-9+.-]*://", s):
+        return "url"
+    return "file"
+
+
+def open_source(source, read_timeout: float | None = 10.0):
+    """``(cv2.VideoCapture, kind)`` for a file, camera index or URL.
+
+    Raises :class:`VideoError` when the file does not exist or nothing can
+    open the source."""
+    import cv2
+
+    kind = _source_kind(source)
+    s = str(source)
+    if kind == "camera":
+        cap = cv2.VideoCapture(int(s))
+        what = f"camera {s}"
+    elif kind == "url":
+        params = []
+        if read_timeout:
+            ms = int(read_timeout * 1000)
+            params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms]
+        cap = cv2.VideoCapture(s, cv2.CAP_FFMPEG, params)
+        what = s
+    else:
+        p = Path(s)
+        if not p.exists():
+            raise VideoError(f"{s}: no such file")
+        if not p.is_file():
+            raise VideoError(f"{s}: not a file")
+        if not os.access(p, os.R_OK):
+            raise VideoError(f"{s}: cannot read (permission denied)")
+        cap = cv2.VideoCapture(s)
+        what = s
+    if not cap.isOpened():
+        cap.release()
+        hint = {"camera": "no such camera, or it is busy",
+                "url": "unreachable, refused, or a format FFmpeg cannot read",
+                "file": "not a video, or a codec this OpenCV build cannot decode"}[kind]
+        raise VideoError(f"{what}: cannot open as a video source ({hint})")
+    return cap, kind
+
+
+def _probe(cap):
+    import cv2
+
+    w = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH) or 0)
+    h = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT) or 0)
+    fps = cap.get(cv2.CAP_PROP_FPS)
+    fps = float(fps) if fps and math.isfinite(fps) and fps > 0 else None
+    n = cap.get(cv2.CAP_PROP_FRAME_COUNT)
+    n = int(n) if n and math.isfinite(n) and n > 0 else None
+    return w, h, fps, n
+
+
+# ------------------------------------------------------------------ output
+def _check_output(output, source, kind) -> Path:
+    out = Path(output)
+    if not out.suffix:
+        raise OutputError(f"{out}: give the output an extension (.mp4, .avi, .mkv): it picks "
+                          f"the container")
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise OutputError(f"{out}: directory {parent} does not exist")
+    if out.is_dir():
+        raise OutputError(f"{out}: is a directory")
+    if kind == "file":
+        same = os.path.realpath(out) == os.path.realpath(source)
+        try:
+            same = same or (out.exists() and os.path.samefile(out, source))
+        except OSError:
+            pass
+        if same:
+            raise OutputError(f"{out}: refusing to overwrite the input video")
+    return out
+
+
+def _fourcc(codec: str) -> int:
+    import cv2
+
+    if not isinstance(codec, str) or len(codec) != 4:
+        raise ValueError(f"codec: expected a four-character code such as mp4v, MJPG, XVID, FFV1, "
+                         f"got {codec!r}")
+    return cv2.VideoWriter_fourcc(*codec)
+
+
+def _open_writer(out: Path, codec: str, fps: float, size, color: bool):
+    """``(writer, temporary path)``; :class:`OutputError` if it cannot be opened."""
+    import cv2
+
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=TEMP_SUFFIX + out.suffix,
+                               dir=out.parent if str(out.parent) else ".")
+    os.close(fd)
+    try:
+        os.chmod(tmp, _file_mode())   # mkstemp makes 0600; the final file gets the usual mode
+    except OSError:  # pragma: no cover
+        pass
+    w = cv2.VideoWriter(tmp, _fourcc(codec), float(fps), (int(size[0]), int(size[1])), bool(color))
+    if not w.isOpened():
+        w.release()
+        _unlink(tmp)
+        raise OutputError(f"{out}: cannot open for writing with codec {codec!r} in a "
+                          f"{out.suffix} container (the codec may be missing from this OpenCV "
+                          f"build or not fit the container; try mp4v with .mp4 or MJPG with .avi)")
+    return w, tmp
+
+
+def _unlink(p) -> None:
+    try:
+        os.unlink(p)
+    except OSError:
+        pass
+
+
+# ------------------------------------------------------------------ pipeline
+class _Stats:
+    def __init__(self):
+        self.decode: list = []
+        self.correct: list = []
+        self.encode: list = []
+        self.dropped = 0
+        self.bad_frames = 0
+        self.written = 0
+        self.stopped = "end"
+        self.message = None
+        self.reader_error = None
+        self.writer_error = None
+        self.seconds = 0.0
+        self.interrupted = False
+        self.reader_stuck = False
+
+    def stages(self) -> dict:
+        def one(v):
+            return {"total_s": float(sum(v)), "frames": len(v),
+                    "median_ms": float(np.median(v) * 1e3) if v else None}
+
+        return {"decode": one(self.decode), "correct": one(self.correct), "encode": one(self.encode)}
+
+
+def _put(q: queue.Queue, item, alive: Callable[[], bool]) -> bool:
+    """Put without blocking forever: gives up (False) once ``alive()`` is false."""
+    while True:
+        try:
+            q.put(item, timeout=0.1)
+            return True
+        except queue.Full:
+            if not alive():
+                return False
+
+
+def _get(q: queue.Queue, alive: Callable[[], bool]):
+    while True:
+        try:
+            return q.get(timeout=0.1)
+        except queue.Empty:
+            if not alive():
+                return None
+
+
+def _run(cap, engine, writer, *, shape, correct: bool, max_frames, read_timeout, queue_size,
+         retries: int, progress, total) -> _Stats:
+    """One pass through the pipeline; returns its statistics (never raises
+    for stream problems: they end up in ``stopped``/``message``)."""
+    st = _Stats()
+    stop = threading.Event()
+    q_in: queue.Queue = queue.Queue(maxsize=queue_size)
+    q_out: queue.Queue = queue.Queue(maxsize=queue_size)
+    # ring sizes: every frame that can be in a queue or a stage at once, so no stage
+    # waits for a free frame (input frames go on to the writer when nothing corrects them)
+    ring = queue_size + 2
+    free_in: queue.Queue = queue.Queue()
+    free_out: queue.Queue = queue.Queue()
+    for _ in range(ring if correct else 2 * ring):
+        free_in.put(np.empty(shape, np.uint8))
+    for _ in range(ring if correct else 0):
+        free_out.put(np.empty(shape, engine.dtype))
+
+    def running():
+        return not stop.is_set()
+
+    def reader():
+        n = 0
+        fails = 0
+        try:
+            while not stop.is_set():
+                if max_frames is not None and n >= max_frames:
+                    _put(q_in, (_END, "max-frames"), running)
+                    return
+                buf = _get(free_in, running)
+                if buf is None:
+                    return
+                t0 = time.perf_counter()
+                ok, frame = cap.read(buf)
+                dt = time.perf_counter() - t0
+                if not ok or frame is None:
+                    free_in.put(buf)
+                    fails += 1
+                    if fails > retries:
+                        _put(q_in, (_END, "end"), running)
+                        return
+                    continue
+                if fails:
+                    st.dropped += fails
+                    log.warning("%d frame(s) could not be decoded after frame %d", fails, n)
+                    fails = 0
+                st.decode.append(dt)
+                n += 1
+                if frame is buf:
+                    release = free_in.put
+                else:   # the decoder allocated a new array (a frame of another size)
+                    free_in.put(buf)
+                    release = None
+                if not _put(q_in, (frame, release), running):
+                    return
+        except BaseException as e:  # noqa: BLE001 - reported by the corrector
+            st.reader_error = e
+            _put(q_in, (_END, "error"), running)
+
+    def writer_loop():
+        try:
+            while True:
+                item = q_out.get()
+                if item is _END:
+                    return
+                arr, release = item
+                if writer is not None:
+                    t0 = time.perf_counter()
+                    writer.write(arr)
+                    st.encode.append(time.perf_counter() - t0)
+                if release is not None:
+                    release(arr)
+                st.written += 1
+                if progress is not None:
+                    progress(st.written, total)
+        except BaseException as e:  # noqa: BLE001 - reported by the corrector
+            st.writer_error = e
+            stop.set()
+
+    t_start = time.perf_counter()
+    rt = threading.Thread(target=reader, name="unbend-video-read", daemon=True)
+    wt = threading.Thread(target=writer_loop, name="unbend-video-write", daemon=True)
+    rt.start()
+    wt.start()
+    interrupted = False
+    warned_shape = False
+    try:
+        while True:
+            try:
+                item = q_in.get(timeout=read_timeout if read_timeout else None)
+            except queue.Empty:
+                st.stopped = "stalled"
+                st.message = (f"no frame from the source for {read_timeout:g} s; stopped "
+                              f"(raise --read-timeout for slow sources)")
+                break
+            frame, release = item
+            if frame is _END:
+                st.stopped = release
+                if release == "error":
+                    st.message = f"reading failed: {st.reader_error}"
+                break
+            if st.writer_error is not None:
+                break
+            if correct:
+                if frame.shape != tuple(shape) or frame.dtype != engine.dtype:
+                    st.bad_frames += 1
+                    st.dropped += 1
+                    if not warned_shape:
+                        log.warning("frame of shape %s %s does not fit the calibration (%s); "
+                                    "dropped", frame.shape, frame.dtype.name, tuple(shape))
+                        warned_shape = True
+                    if release is not None:
+                        release(frame)
+                    continue
+                out = _get(free_out, wt.is_alive)
+                if out is None:
+                    break
+                t0 = time.perf_counter()
+                engine(frame, out)
+                st.correct.append(time.perf_counter() - t0)
+                if release is not None:
+                    release(frame)
+                if not _put(q_out, (out, free_out.put), wt.is_alive):
+                    break
+            else:
+                if frame.shape != tuple(shape):
+                    st.dropped += 1
+                    if release is not None:
+                        release(frame)
+                    continue
+                if not _put(q_out, (frame, release), wt.is_alive):
+                    break
+    except KeyboardInterrupt:
+        interrupted = True
+        st.stopped = "interrupted"
+        st.message = "interrupted: stopped reading, wrote the frames already corrected"
+    except BaseException as e:
+        st.stopped = "error"
+        st.message = f"correction failed: {e}"
+        if not isinstance(e, Exception):
+            raise
+    finally:
+        stop.set()
+        _put(q_out, _END, wt.is_alive)
+        wt.join()                  # drains what was corrected; then the caller releases
+        st.seconds = time.perf_counter() - t_start
+        rt.join(timeout=0.2 if st.stopped == "stalled" else 2.0)
+        if rt.is_alive():          # blocked inside cap.read() (a stalled live source)
+            st.reader_stuck = True
+    if st.writer_error is not None:
+        st.stopped = "error"
+        st.message = f"writing failed: {st.writer_error}"
+    st.interrupted = interrupted
+    return st
+
+
+# ------------------------------------------------------------------ the job
+def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps: float | None = None,
+                  framing: str = "same", border: str = "constant", border_value: float = 0.0,
+                  refine="auto", device=None, max_frames: int | None = None,
+                  read_timeout: float | None = 10.0, queue_size: int = 4, baseline: bool = False,
+                  progress: Callable | None = None, undistorter=None) -> VideoReport:
+    """Undistort a video (file, camera index or URL) into ``output`` (or
+    only count, with ``output=None``).
+
+    ``calibration``: a :class:`~unbend.calib.calfile.Calibration` or a file
+    path (ignored when ``undistorter`` gives a ready engine).  ``codec``:
+    the writer's fourcc (``mp4v``, ``MJPG``, ``XVID``, ``FFV1``, ...);
+    ``fps``: output frame rate (default: the source's, else 30).
+    ``max_frames``: stop after that many frames.  ``read_timeout``: seconds
+    without a frame that count as a stall (``None`` or 0: wait forever).
+    ``queue_size``: depth of each queue between the stages.
+    ``progress(frames_done, total_or_None)`` is called from the writer thread.
+
+    Raises before any work: :class:`VideoError` (missing file, source that
+    cannot be opened, frame size other than the calibration's),
+    :class:`OutputError` (output that cannot be opened, that is the input,
+    or whose directory is missing), ``CalibrationError``, ``OpenCLError``.
+    Stream problems during the run (stall, decode failures, write failures)
+    are reported in the returned :class:`VideoReport`.  Ctrl-C raises
+    :class:`VideoInterrupted` with the report, after the output is released.
+    """
+    if max_frames is not None and (isinstance(max_frames, bool) or int(max_frames) < 1):
+        raise ValueError(f"max_frames: expected a positive integer, got {max_frames!r}")
+    if fps is not None and not (math.isfinite(float(fps)) and float(fps) > 0):
+        raise ValueError(f"fps: expected a positive number, got {fps!r}")
+    if read_timeout is not None and not (math.isfinite(float(read_timeout)) and read_timeout >= 0):
+        raise ValueError(f"read_timeout: expected seconds >= 0, got {read_timeout!r}")
+    if not isinstance(queue_size, int) or queue_size < 1:
+        raise ValueError(f"queue_size: expected a positive integer, got {queue_size!r}")
+    kind = _source_kind(source)
+    if baseline and kind != "file":
+        raise ValueError("baseline: needs a file source (a live stream cannot be replayed)")
+    out_path = None
+    if output is not None:
+        out_path = _check_output(output, source, kind)
+        _fourcc(codec)
+
+    cap, kind = open_source(source, read_timeout)
+    st = None
+    try:
+        w, h, fps_in, n_frames = _probe(cap)
+        if undistorter is None:
+            from ..calib.calfile import Calibration, load_calibration
+
+            cal = calibration if isinstance(calibration, Calibration) else load_calibration(calibration)
+        else:
+            cal = undistorter.calibration
+        cw, ch = cal.image_size
+        if w and h and (w, h) != (cw, ch):
+            raise VideoError(f"{source}: frames are {w}x{h} but the calibration is for {cw}x{ch} "
+                             f"(W x H)")
+        rep = VideoReport(source=str(source), output=str(out_path) if out_path else None,
+                          codec=codec if out_path else None, width=cw, height=ch, fps_in=fps_in,
+                          expected_frames=n_frames)
+        if fps is not None:
+            rep.fps_out = float(fps)
+        elif fps_in is not None:
+            rep.fps_out = fps_in
+        else:
+            rep.fps_out = DEFAULT_FPS
+            if out_path is not None:
+                rep.warnings.append(f"the source reports no frame rate; writing at "
+                                    f"{DEFAULT_FPS:g} fps (use --fps)")
+        if undistorter is None:
+            from ..host.engine import Undistorter
+
+            undistorter = Undistorter(cal, channels=3, dtype=np.uint8, framing=framing,
+                                      border=border, border_value=border_value, refine=refine,
+                                      device=device)
+        elif undistorter.channels != 3 or undistorter.dtype != np.uint8:
+            raise ValueError(f"undistorter: expected one for 3-channel uint8 frames (what "
+                             f"VideoCapture decodes), got {undistorter.channels} channel(s) "
+                             f"{undistorter.dtype.name}")
+        rep.device = undistorter.device.name.strip()
+        shape = (ch, cw, 3)
+        retries = FILE_RETRIES if kind == "file" else LIVE_RETRIES
+        common = dict(shape=shape, max_frames=max_frames, read_timeout=read_timeout,
+                      queue_size=queue_size, retries=retries)
+
+        if baseline:
+            rep.baseline = _baseline(source, read_timeout, out_path, codec, rep.fps_out,
+                                     (cw, ch), common)
+
+        writer = tmp = None
+        if out_path is not None:
+            writer, tmp = _open_writer(out_path, codec, rep.fps_out, (cw, ch), True)
+        total = n_frames if kind == "file" else None
+        if max_frames is not None:
+            total = min(total, max_frames) if total else max_frames
+        try:
+            st = _run(cap, undistorter, writer, correct=True, progress=progress, total=total,
+                      **common)
+        finally:
+            if writer is not None:
+                writer.release()
+                if st is not None and st.written > 0:
+                    os.replace(tmp, out_path)
+                    rep.output_written = True
+                else:
+                    _unlink(tmp)
+        rep.frames = st.written
+        rep.dropped = st.dropped
+        rep.seconds = st.seconds
+        rep.fps = st.written / st.seconds if st.seconds > 0 else 0.0
+        rep.stages = st.stages()
+        rep.stopped = st.stopped
+        rep.message = st.message
+        if st.dropped:
+            rep.warnings.append(f"{st.dropped} frame(s) dropped ("
+                                + (f"{st.bad_frames} of the wrong size, " if st.bad_frames else "")
+                                + f"{st.dropped - st.bad_frames} not decodable)")
+        if st.stopped == "end" and n_frames and st.written + st.dropped < n_frames \
+                and kind == "file":
+            rep.warnings.append(f"the container announces {n_frames} frames; {st.written} were "
+                                f"decoded (the count may be an estimate, or the file truncated)")
+        if st.written == 0 and st.stopped in ("end", "max-frames"):
+            rep.stopped = "error"
+            rep.message = "no frame could be decoded from the source"
+        if rep.baseline and rep.baseline["seconds"] > 0 and st.seconds > 0:
+            rep.ratio = st.seconds / rep.baseline["seconds"]
+        if st.interrupted:
+            raise VideoInterrupted(rep)
+        return rep
+    finally:
+        if st is None or not st.reader_stuck:
+            cap.release()   # (a reader stuck in cap.read() keeps it: releasing under it crashes)
+
+
+def _baseline(source, read_timeout, out_path, codec, fps, size, common) -> dict:
+    """Decode + encode alone through the same pipeline (a temporary output
+    next to the real one, deleted afterwards)."""
+    cap, _ = open_source(source, read_timeout)
+    writer = tmp = st = None
+    try:
+        if out_path is not None:
+            writer, tmp = _open_writer(out_path, codec, fps, size, True)
+        st = _run(cap, None, writer, correct=False, progress=None, total=None, **common)
+    finally:
+        if writer is not None:
+            writer.release()
+            _unlink(tmp)
+        if st is None or not st.reader_stuck:
+            cap.release()
+    if st.interrupted:
+        raise KeyboardInterrupt
+    return {"seconds": st.seconds, "frames": st.written,
+            "fps": st.written / st.seconds if st.seconds > 0 else 0.0,
+            "stages": st.stages(), "stopped": st.stopped}

@@ -129,6 +129,33 @@ def test_matches_reference(device, lens, dtype, channels, border, framing):
         assert np.count_nonzero(got == np.asarray(BORDER_VALUES[dtype], dtype)) > 0
 
 
+@pytest.mark.parametrize("vector_width, pair_loads", [(1, False), (4, False), (8, False), (8, True)])
+@pytest.mark.parametrize("dtype, channels, border", [
+    (np.uint8, 1, "constant"), (np.uint8, 3, "replicate"), (np.uint8, 4, "constant"),
+    (np.uint16, 3, "constant"), (np.float32, 4, "replicate"), (np.float32, 1, "constant"),
+])
+def test_portable_code_paths(device, monkeypatch, vector_width, pair_loads, dtype, channels, border):
+    """The paths other devices take (GPUs: one pixel per work item, no
+    unaligned pair loads) give the same results, on every device; and a
+    width that is not a multiple of the vector width (unaligned stores)."""
+    if pair_loads:
+        from unbend.host.context import select_device
+
+        if not engine_mod._unaligned_loads_ok(select_device(device)):
+            pytest.skip("pair loads are only used on x86 CPU devices")
+    monkeypatch.setattr(engine_mod, "CPU_VECTOR_WIDTH", vector_width)
+    monkeypatch.setattr(engine_mod, "GPU_VECTOR_WIDTH", vector_width)
+    monkeypatch.setattr(engine_mod, "_unaligned_loads_ok", lambda d: pair_loads)
+    w, h = 157, 61                      # not a multiple of any vector width
+    cal = calibration("strong", (w, h))
+    u = Undistorter(cal, channels=channels, dtype=dtype, framing="fit", border=border,
+                    border_value=BORDER_VALUES[dtype], refine=1, device=device)
+    assert u.vector_width == vector_width and u.pair_loads == pair_loads
+    shape = (h, w) if channels == 1 else (h, w, channels)
+    img = textured(shape, dtype, seed=11)
+    assert_close_to_reference(u(img), reference_output(u, img), dtype)
+
+
 @pytest.mark.parametrize("lens", ["gain-conic", "gain-zero-order", "gain-first-order", "gain-sine"])
 @pytest.mark.parametrize("refine", [0, 1, 2])
 def test_gains_maps_match_float64(device, lens, refine):

@@ -54,9 +54,11 @@ REFINE_TOLERANCE_PX = 0.01
 #: frames up to this many pixels are checked at every pixel, larger ones on a stride
 FULL_CHECK_PIXELS = 4 * 1024 * 1024
 MAX_TERMS = 9
-#: output pixels per work item along x, and the work-group width
-PX_PER_ITEM = 1
-LOCAL_X = 64
+#: output pixels per work item along x (one OpenCL vector) on CPU devices / others
+CPU_VECTOR_WIDTH = 8
+GPU_VECTOR_WIDTH = 1
+#: work-group shape (work items along x, rows)
+LOCAL_SIZE = (16, 4)
 
 _SOURCE = "undistort.cl"
 _auto_lock = threading.Lock()
@@ -90,6 +92,16 @@ def _reference(forward: BrownModel, size, scale: float, stride: int):
             _ref_cache.clear()
         _ref_cache[key] = hit
     return hit
+
+
+def _unaligned_loads_ok(device) -> bool:
+    """x86 CPU devices (little endian, unaligned loads allowed): the kernel may
+    read a pair of adjacent pixels with one load (``PAIR_LOADS``)."""
+    cl = import_cl()
+    if not device.type & cl.device_type.CPU or not device.endian_little:
+        return False
+    desc = " ".join(str(getattr(device, a, "")) for a in ("version", "name", "vendor")).lower()
+    return any(k in desc for k in ("x86", "intel", "amd", "epyc", "ryzen", "xeon", "core(tm)"))
 
 
 class Undistorter:
@@ -183,7 +195,8 @@ class Undistorter:
         w, h = self.size
         #: the normalising length L (half the frame diagonal), pixels
         self.length = 0.5 * math.hypot(w, h)
-        self._base_defines = self._geometry_defines()
+        if w < 2:
+            raise CalibrationError(f"image_size: the engine needs images at least 2 pixels wide, got {w}x{h}")
 
         # --------------------------------------------------------- compile
         cl = import_cl()
@@ -195,6 +208,12 @@ class Undistorter:
         self._buffers = None
         self.last_event = None
         self.zero_copy = shares_host_memory(self.device)
+        vw = CPU_VECTOR_WIDTH if self.device.type & cl.device_type.CPU else GPU_VECTOR_WIDTH
+        while vw > w:
+            vw //= 2
+        self.vector_width = vw if vw in (1, 4, 8) else 1
+        self.pair_loads = _unaligned_loads_ok(self.device)
+        self._base_defines = self._geometry_defines()
         if refine == "auto":
             self.refine, self._mapping_error = self._auto_refine()
         else:
@@ -219,7 +238,7 @@ class Undistorter:
             "DCX": (cx - icx) / L, "DCY": (cy - icy) / L,
             "DTYPE": DTYPES[self.dtype], "CHANNELS": self.channels,
             "BORDER": BORDERS[self.border], "BORDER_VALUE": self.border_value,
-            "PX_PER_ITEM": PX_PER_ITEM,
+            "VW": self.vector_width, "PAIR_LOADS": int(self.pair_loads),
         }
         d.update(codegen.model_defines("INV", self.inverse.normalised(L)))
         d.update(codegen.model_defines("FWD", self.forward.normalised(L)))
@@ -285,17 +304,25 @@ class Undistorter:
         map_y = np.empty((h, w), np.float32)
         mx_g = cl.Buffer(self.context, mf.WRITE_ONLY, map_x.nbytes)
         my_g = cl.Buffer(self.context, mf.WRITE_ONLY, map_y.nbytes)
-        lx = LOCAL_X
-        gsize = ((w + lx - 1) // lx * lx, h)
         with self._lock:
             knl.set_args(mx_g, my_g, np.int32(w), np.int32(h))
-            cl.enqueue_nd_range_kernel(self.queue, knl, gsize, (lx, 1))
+            cl.enqueue_nd_range_kernel(self.queue, knl, *self._launch_size())
             cl.enqueue_copy(self.queue, map_x, mx_g)
             cl.enqueue_copy(self.queue, map_y, my_g)
             self.queue.finish()
         mx_g.release()
         my_g.release()
         return map_x, map_y
+
+    def _launch_size(self):
+        """(global, local) sizes: VW pixels per work item, rounded up to whole
+        work-groups (the kernel clamps, so extra items redo edge pixels)."""
+        w, h = self.size
+        lx, ly = LOCAL_SIZE
+        gx = (w + self.vector_width - 1) // self.vector_width
+        lx = min(lx, gx)
+        ly = min(ly, h)
+        return ((gx + lx - 1) // lx * lx, (h + ly - 1) // ly * ly), (lx, ly)
 
     def maps(self):
         """``(map_x, map_y)``: float32 HxW source positions, exactly those the
@@ -360,9 +387,7 @@ class Undistorter:
             out = np.empty(image.shape, self.dtype)
         cl = self._cl
         w, h = self.size
-        lx = LOCAL_X
-        gx = (w + PX_PER_ITEM - 1) // PX_PER_ITEM
-        gsize = ((gx + lx - 1) // lx * lx, h)
+        gsize, lsize = self._launch_size()
         with self._lock:
             if self._buffers is None:
                 self._alloc()
@@ -377,7 +402,7 @@ class Undistorter:
                     m.base.release(q)
             else:
                 cl.enqueue_copy(q, src_g, np.ascontiguousarray(image))
-            self.last_event = cl.enqueue_nd_range_kernel(q, self._knl, gsize, (lx, 1))
+            self.last_event = cl.enqueue_nd_range_kernel(q, self._knl, gsize, lsize)
             if self.zero_copy:
                 m, _ = cl.enqueue_map_buffer(q, dst_g, cl.map_flags.READ, 0, image.shape,
                                              self.dtype, wait_for=[self.last_event])

@@ -17,6 +17,13 @@
  *   source position x_d = p + L d = q + b,  b = a (1/s - 1) + L d
  * Working with the offset b keeps float32 well conditioned on big frames.
  *
+ * Each work item computes VW consecutive output pixels of one row as one
+ * OpenCL vector (VW = 1 on GPUs, 8 on CPUs).  Explicit vectors
+ * because PoCL's work-group vectoriser gives up on this kernel (LLVM's SLP
+ * pass pairs the x and y arithmetic first).  The per-row terms (y) are
+ * scalars.  The coordinate function (source_offset) is the same for both
+ * kernels.
+ *
  * Every macro has a default here, so the file compiles on its own; the host
  * (unbend/host/codegen.py) sets them with -D options.  Hot code avoids the
  * floor/clamp/fmin/fmax built-ins (slow scalar calls on PoCL): casts,
@@ -33,14 +40,20 @@
 #ifndef BORDER
 #define BORDER 0             /* 0: constant, 1: replicate */
 #endif
+#ifndef PAIR_LOADS
+#define PAIR_LOADS 0         /* 1: read each horizontal pixel pair with one unaligned load
+                                (x86 CPUs only: little endian, unaligned access allowed) */
+#endif
 #ifndef BORDER_VALUE
 #define BORDER_VALUE 0.0f
 #endif
 #ifndef REFINE
 #define REFINE 0             /* Newton steps on the forward model: 0, 1, 2 */
 #endif
-#ifndef PX_PER_ITEM
-#define PX_PER_ITEM 1        /* output pixels per work item, along x */
+#ifndef VW
+#define VW 1                 /* output pixels per work item (one vector), along x: 1, 4 or 8
+                                (16 crashes PoCL on AVX2: the 512-bit vector ABI);
+                                the image width must be at least VW */
 #endif
 
 /* framing: centre c = (CXI + CXF, CYI + CYF), L = LEN, INV_SL = 1/(s L), SM1 = 1/s - 1 */
@@ -240,6 +253,45 @@
 #endif
 
 #define TWO_PI_F 6.28318530717958647692f
+/* helpers must be inlined: a call inside the work-item loop stops PoCL's vectoriser */
+#define INLINE static inline __attribute__((always_inline))
+
+#define CAT2(a, b) a##b
+#define XCAT2(a, b) CAT2(a, b)
+
+/* --------------------------------------------------------- vector lanes */
+/* LANE(v, i) is lane i of a vector; FOR_LANES(M) expands M(0) ... M(VW-1).
+ * No private arrays and no vloadn / vstoren: PoCL keeps private arrays in
+ * per-work-item memory and compiles vloadn / vstoren to calls. */
+#if VW == 1
+typedef float vf;
+typedef int vi;
+#define VSUF
+#define LANES 0
+#define LANE(v, i) (v)
+#define FOR_LANES(M) M(0)
+#define ALL_LANES(m) (m)
+#elif VW == 4
+#define VSUF 4
+#define LANES ((int4)(0, 1, 2, 3))
+#define LANE(v, i) ((v).s##i)
+#define FOR_LANES(M) M(0) M(1) M(2) M(3)
+#define ALL_LANES(m) ((m).s0 & (m).s1 & (m).s2 & (m).s3)
+#elif VW == 8
+#define VSUF 8
+#define LANES ((int8)(0, 1, 2, 3, 4, 5, 6, 7))
+#define LANE(v, i) ((v).s##i)
+#define FOR_LANES(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7)
+#define ALL_LANES(m) ((m).s0 & (m).s1 & (m).s2 & (m).s3 & (m).s4 & (m).s5 & (m).s6 & (m).s7)
+#else
+#error "VW must be 1, 4 or 8"
+#endif
+#if VW > 1
+typedef XCAT2(float, VSUF) vf;
+typedef XCAT2(int, VSUF) vi;
+#endif
+#define TO_F(x) XCAT2(convert_float, VSUF)(x)
+#define TO_I(x) XCAT2(convert_int, VSUF)(x)     /* rounds towards zero */
 
 /* ------------------------------------------------------------- the model */
 
@@ -247,40 +299,39 @@
  * Returns f; with jac, also (df/dx, df/dy) = df/dtheta * (-y, x) / r2 (0 at r = 0).
  * conic and sine use cos t, sin t from the direction (no atan2); zero- and
  * first-order need t itself: t = atan2(y, x) - alpha wrapped to [0, 2 pi). */
-inline float gain_eval(const int kind, const float ga, const float gb, const float gc,
-                       const float galpha, const float gca, const float gsa,
-                       const float x, const float y, const float r2, const int jac,
-                       float *dfx, float *dfy)
+INLINE vf gain_eval(const int kind, const float ga, const float gb, const float gc,
+                    const float galpha, const float gca, const float gsa,
+                    const vf x, const vf y, const vf r2, const int jac, vf *dfx, vf *dfy)
 {
-    float f = 1.0f, df = 0.0f;
+    vf f = 1.0f, df = 0.0f;
     if (kind == 1 || kind == 4) {
-        const int nz = r2 > 0.0f;
-        const float ir = nz ? 1.0f / sqrt(nz ? r2 : 1.0f) : 0.0f;
-        const float cx = nz ? x * ir : 1.0f, sy = nz ? y * ir : 0.0f;   /* cos, sin theta */
-        const float ct = cx * gca + sy * gsa;                           /* cos t */
-        const float st = sy * gca - cx * gsa;                           /* sin t */
+        const vi nz = r2 > 0.0f;
+        const vf ir = 1.0f / sqrt(nz ? r2 : 1.0f);
+        const vf cx = nz ? x * ir : 1.0f, sy = nz ? y * ir : 0.0f;     /* cos, sin theta */
+        const vf ct = cx * gca + sy * gsa;                             /* cos t */
+        const vf st = sy * gca - cx * gsa;                             /* sin t */
         if (kind == 1) {
-            f = sqrt(ct * ct + gb * gb * st * st);
+            f = sqrt(ct * ct + (gb * gb) * st * st);
             if (jac) df = f > 0.0f ? (gb * gb - 1.0f) * st * ct / f : 0.0f;
         } else {
             f = ga * st + gb;
             if (jac) df = ga * ct;
         }
     } else if (kind == 2 || kind == 3) {
-        float t = atan2(y, x) - galpha;
+        vf t = atan2(y, x) - galpha;
         t = t < 0.0f ? t + TWO_PI_F : t;
         t = t < 0.0f ? t + TWO_PI_F : t;
         if (kind == 2) {
             f = ga * (t * t - TWO_PI_F * t) + gb;
             if (jac) df = ga * (2.0f * t - TWO_PI_F);
         } else {
-            const float tb = t - gb, tp = t - TWO_PI_F;
+            const vf tb = t - gb, tp = t - TWO_PI_F;
             f = ga * t * tb * tp + gc;
             if (jac) df = ga * (tb * tp + t * tp + t * tb);
         }
     }
     if (jac) {
-        const float inv = r2 > 0.0f ? 1.0f / r2 : 0.0f;
+        const vf inv = r2 > 0.0f ? 1.0f / r2 : 0.0f;
         *dfx = -df * y * inv;
         *dfy = df * x * inv;
     }
@@ -291,33 +342,33 @@ inline float gain_eval(const int kind, const float ga, const float gb, const flo
  * (x, y); with jac also the Jacobian of (x, y) -> (x + ox, y + oy), exactly as
  * BrownModel.apply_with_jacobian.  nr, nt, k, p and the gain are
  * compile-time constants at every call, so the loops unroll and fold. */
-inline void brown_eval(const float x, const float y,
+INLINE void brown_eval(const vf x, const vf y,
                        const int nr, const float *k, const int nt, const float *p,
                        const int gk, const float ga, const float gb, const float gc,
                        const float galpha, const float gca, const float gsa,
-                       const int jac, float *ox, float *oy,
-                       float *jxx, float *jxy, float *jyx, float *jyy)
+                       const int jac, vf *ox, vf *oy, vf *jxx, vf *jxy, vf *jyx, vf *jyy)
 {
-    const float r2 = x * x + y * y;
-    float dx = 0.0f, dy = 0.0f;
-    float axx = 1.0f, axy = 0.0f, ayx = 0.0f, ayy = 1.0f;
+    const vf r2 = x * x + y * y;
+    vf dx = 0.0f, dy = 0.0f;
+    vf axx = 1.0f, axy = 0.0f, ayx = 0.0f, ayy = 1.0f;
     if (nr > 0) {
-        float R = 0.0f, dR = 0.0f;
-        for (int i = nr - 1; i >= 0; --i)
+        const int top = nr > 0 ? nr - 1 : 0;
+        vf R = k[top], dR = (float)nr * k[top];
+        for (int i = nr - 2; i >= 0; --i)
             R = R * r2 + k[i];
         R = R * r2;                                        /* sum K_i r^2i */
         if (jac) {
-            for (int i = nr - 1; i >= 0; --i)
+            for (int i = nr - 2; i >= 0; --i)
                 dR = dR * r2 + (float)(i + 1) * k[i];      /* dR / d(r^2) */
         }
-        float dgx = 0.0f, dgy = 0.0f;
-        const float g = gk ? gain_eval(gk, ga, gb, gc, galpha, gca, gsa, x, y, r2, jac, &dgx, &dgy)
-                           : 1.0f;
-        const float gR = g * R;
+        vf dgx = 0.0f, dgy = 0.0f;
+        const vf g = gk ? gain_eval(gk, ga, gb, gc, galpha, gca, gsa, x, y, r2, jac, &dgx, &dgy)
+                        : (vf)(1.0f);
+        const vf gR = g * R;
         dx = x * gR;
         dy = y * gR;
         if (jac) {
-            const float g2dR = 2.0f * g * dR;
+            const vf g2dR = 2.0f * g * dR;
             axx += gR + x * (R * dgx + g2dR * x);
             axy += x * (R * dgy + g2dR * y);
             ayx += y * (R * dgx + g2dR * x);
@@ -325,24 +376,26 @@ inline void brown_eval(const float x, const float y,
         }
     }
     if (nt >= 2) {
-        float S = 1.0f, dS = 0.0f;
+        vf S = 1.0f, dS = 0.0f;
         if (nt > 2) {
-            float acc = 0.0f;
-            for (int j = nt - 1; j >= 2; --j)
+            const int top = nt > 2 ? nt - 1 : 2;
+            vf acc = p[top];
+            dS = (float)(nt - 2) * p[top];
+            for (int j = nt - 2; j >= 2; --j)
                 acc = acc * r2 + p[j];
             S = 1.0f + acc * r2;
             if (jac) {
-                for (int j = nt - 1; j >= 2; --j)
+                for (int j = nt - 2; j >= 2; --j)
                     dS = dS * r2 + (float)(j - 1) * p[j];
             }
         }
         const float p1 = p[0], p2 = p[1];
-        const float tx = p1 * (r2 + 2.0f * x * x) + 2.0f * p2 * x * y;
-        const float ty = 2.0f * p1 * x * y + p2 * (r2 + 2.0f * y * y);
+        const vf tx = p1 * (r2 + 2.0f * x * x) + 2.0f * p2 * x * y;
+        const vf ty = 2.0f * p1 * x * y + p2 * (r2 + 2.0f * y * y);
         dx += tx * S;
         dy += ty * S;
         if (jac) {
-            const float cross = (2.0f * p1 * y + 2.0f * p2 * x) * S;
+            const vf cross = (2.0f * p1 * y + 2.0f * p2 * x) * S;
             axx += (6.0f * p1 * x + 2.0f * p2 * y) * S + 2.0f * tx * dS * x;
             axy += cross + 2.0f * tx * dS * y;
             ayx += cross + 2.0f * ty * dS * x;
@@ -359,26 +412,28 @@ inline void brown_eval(const float x, const float y,
 #define INV_ARGS INV_NR, ki, INV_NT, pi_, INV_GAIN, INV_GA, INV_GB, INV_GC, INV_GALPHA, INV_GCA, INV_GSA
 #define FWD_ARGS FWD_NR, kf, FWD_NT, pf, FWD_GAIN, FWD_GA, FWD_GB, FWD_GC, FWD_GALPHA, FWD_GCA, FWD_GSA
 
-/* The one coordinate function of both kernels: the source offset (bx, by)
- * of output pixel (u, v); the source position is (u + bx, v + by). */
-inline void source_offset(const int u, const int v, float *bx, float *by)
+/* The one coordinate function of both kernels: the source offsets (bx, by)
+ * of the output pixels (u, v) (u: VW columns, v: one row); the source
+ * positions are (u + bx, v + by). */
+INLINE void source_offset(const vi u, const int v, vf *bx, vf *by)
 {
     const float ki[9] = {INV_K1, INV_K2, INV_K3, INV_K4, INV_K5, INV_K6, INV_K7, INV_K8, INV_K9};
     const float pi_[9] = {INV_P1, INV_P2, INV_P3, INV_P4, INV_P5, INV_P6, INV_P7, INV_P8, INV_P9};
-    const float ax = (float)(u - CXI) - CXF;
-    const float ay = (float)(v - CYI) - CYF;
-    const float tx = ax * INV_SL, ty = ay * INV_SL;
-    float dx, dy, j0, j1, j2, j3;
+    const vf ax = TO_F(u - CXI) - CXF;
+    const float ay = (float)(v - CYI) - CYF;                      /* per row */
+    const vf tx = ax * INV_SL;
+    const vf ty = (vf)(ay * INV_SL);
+    vf dx, dy, j0, j1, j2, j3;
     brown_eval(tx + DCX, ty + DCY, INV_ARGS, 0, &dx, &dy, &j0, &j1, &j2, &j3);
 #if REFINE > 0
     const float kf[9] = {FWD_K1, FWD_K2, FWD_K3, FWD_K4, FWD_K5, FWD_K6, FWD_K7, FWD_K8, FWD_K9};
     const float pf[9] = {FWD_P1, FWD_P2, FWD_P3, FWD_P4, FWD_P5, FWD_P6, FWD_P7, FWD_P8, FWD_P9};
     for (int s = 0; s < REFINE; ++s) {
-        float ex, ey, a, b, c, d;
+        vf ex, ey, a, b, c, d;
         brown_eval(tx + dx, ty + dy, FWD_ARGS, 1, &ex, &ey, &a, &b, &c, &d);
         ex += dx;                       /* forward(t + d) - t, normalised */
         ey += dy;
-        const float idet = 1.0f / (a * d - b * c);
+        const vf idet = 1.0f / (a * d - b * c);
         dx -= (d * ex - b * ey) * idet;
         dy -= (a * ey - c * ex) * idet;
     }
@@ -394,144 +449,266 @@ inline void source_offset(const int u, const int v, float *bx, float *by)
 
 /* ------------------------------------------------------------- sampling */
 #if DTYPE == 0
-typedef uchar pix_t;
+#define PIXNAME uchar
 #define DTNAME u8
 #define MAXV 255.0f
+#define TO_PIX(x) XCAT2(convert_uchar, VSUF)(x)
 #elif DTYPE == 1
-typedef ushort pix_t;
+#define PIXNAME ushort
 #define DTNAME u16
 #define MAXV 65535.0f
+#define TO_PIX(x) XCAT2(convert_ushort, VSUF)(x)
 #elif DTYPE == 2
-typedef float pix_t;
+#define PIXNAME float
 #define DTNAME f32
 #else
 #error "DTYPE must be 0 (uint8), 1 (uint16) or 2 (float32)"
 #endif
-
-#if CHANNELS == 1
-typedef float val_t;
-#define LOAD(i) ((float)src[(i)])
-#elif CHANNELS == 3
-typedef float3 val_t;
-#define LOAD(i) (convert_float3(vload3((i), src)))
-#elif CHANNELS == 4
-typedef float4 val_t;
-#define LOAD(i) (convert_float4(vload4((i), src)))
+typedef PIXNAME pix_t;
+#if VW > 1
+typedef XCAT2(PIXNAME, VSUF) vpix;
 #else
+typedef pix_t vpix;
+#endif
+
+#if CHANNELS != 1 && CHANNELS != 3 && CHANNELS != 4
 #error "CHANNELS must be 1, 3 or 4"
 #endif
-
-#if DTYPE == 2
-#define STORE_CONV(x) (x)
-#else
-/* round half up (floor(x + 0.5) for x >= -0.5) and saturate */
-#define SAT(x) ((x) < 0.0f ? 0.0f : ((x) > MAXV ? MAXV : (x)))
-#endif
-
-#if CHANNELS == 1
-#if DTYPE == 2
-#define STORE(i, x) (dst[(i)] = (x))
-#else
-#define STORE(i, x) do { float r_ = (x) + 0.5f; r_ = SAT(r_); dst[(i)] = (pix_t)r_; } while (0)
-#endif
-#elif CHANNELS == 3
-#if DTYPE == 0
-#define STORE(i, x) do { float3 r_ = (x) + 0.5f; r_ = SAT(r_); vstore3(convert_uchar3(r_), (i), dst); } while (0)
-#elif DTYPE == 1
-#define STORE(i, x) do { float3 r_ = (x) + 0.5f; r_ = SAT(r_); vstore3(convert_ushort3(r_), (i), dst); } while (0)
-#else
-#define STORE(i, x) vstore3((x), (i), dst)
-#endif
-#else
-#if DTYPE == 0
-#define STORE(i, x) do { float4 r_ = (x) + 0.5f; r_ = SAT(r_); vstore4(convert_uchar4(r_), (i), dst); } while (0)
-#elif DTYPE == 1
-#define STORE(i, x) do { float4 r_ = (x) + 0.5f; r_ = SAT(r_); vstore4(convert_ushort4(r_), (i), dst); } while (0)
-#else
-#define STORE(i, x) vstore4((x), (i), dst)
-#endif
-#endif
+typedef XCAT2(PIXNAME, 4) pix4;
 
 #define CAT4(a, b, c, d) a##b##c##d
 #define XCAT4(a, b, c, d) CAT4(a, b, c, d)
 #define KNAME(dt, ch) XCAT4(undistort_, dt, _c, ch)
 
-/* Bilinear sample (Eq 2-2) at (u + bx, v + by) with the border semantics of
+/* One channel: select the taps from the pairs, border, Eq 2-2, convert. */
+#if BORDER == 0
+#define BORDER_TAPS                                                  \
+        t00 = m00 ? t00 : BORDER_VALUE;                              \
+        t10 = m10 ? t10 : BORDER_VALUE;                              \
+        t01 = m01 ? t01 : BORDER_VALUE;                              \
+        t11 = m11 ? t11 : BORDER_VALUE;
+#else
+#define BORDER_TAPS
+#endif
+#if DTYPE == 2
+#define CONVERT_OUT(val) (val)
+#else
+/* round half up (floor(x + 0.5) for x >= -0.5), saturate */
+#define CONVERT_OUT(val) TO_PIX(SAT_ROUND(val))
+INLINE vf SAT_ROUND(const vf val)
+{
+    const vf r = val + 0.5f;
+    return r < 0.0f ? 0.0f : (r > MAXV ? MAXV : r);
+}
+#endif
+#define CHANNEL(res, a0, b0, a1, b1)                                 \
+    vpix res;                                                        \
+    {                                                                \
+        vf t00 = (a0), t10 = (b0), t01 = (a1), t11 = (b1);           \
+        if (!interior) {                                             \
+            t00 = first_is_b ? (b0) : (a0); t10 = second_is_a ? (a0) : (b0); \
+            t01 = first_is_b ? (b1) : (a1); t11 = second_is_a ? (a1) : (b1); \
+            BORDER_TAPS                                              \
+        }                                                            \
+        const vf top = t00 + wx * (t10 - t00);                       \
+        const vf bot = t01 + wx * (t11 - t01);                       \
+        res = CONVERT_OUT(top + wy * (bot - top));                   \
+    }
+
+/* Bilinear samples (Eq 2-2) at (u + bx, v + by), written to dst row v from
+ * column ub (VW pixels), with the border semantics of
  * reference.remap_bilinear: each of the four taps outside the image is the
  * border value (constant) or the nearest edge pixel (replicate); a
- * non-finite position is the border value / pixel (0, 0). */
-inline val_t sample(__global const pix_t *src, const int W, const int H,
-                    const int u, const int v, float bx, float by)
+ * non-finite position is treated as (-2, -2).
+ *
+ * The two horizontal taps are read as one pair of adjacent pixels starting
+ * at column cx = x0 clamped to [0, W - 2] (W >= 2): tap x0 is the pair's
+ * second pixel when x0 >= W - 1, tap x0 + 1 its first when x0 < 0, which is
+ * exactly the clamp of each tap. */
+INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *restrict dst,
+                         const int W, const int H, const vi u, const int v, const int ub,
+                         vf bx, vf by, const int interior)
 {
-    const int fin = (bx - bx == 0.0f) && (by - by == 0.0f);   /* finite */
-    const float lox = (float)(-2 - u), hix = (float)(W + 1 - u);
-    const float loy = (float)(-2 - v), hiy = (float)(H + 1 - v);
-    bx = fin ? bx : lox;
-    by = fin ? by : loy;
-    bx = bx < lox ? lox : (bx > hix ? hix : bx);
-    by = by < loy ? loy : (by > hiy ? hiy : by);
-    int fx = (int)bx, fy = (int)by;                /* floor without floor() */
-    fx -= (bx < (float)fx) ? 1 : 0;
-    fy -= (by < (float)fy) ? 1 : 0;
-    const float wx = bx - (float)fx, wy = by - (float)fy;
-    const int x0 = u + fx, y0 = v + fy, x1 = x0 + 1, y1 = y0 + 1;
-    const int cx0 = x0 < 0 ? 0 : (x0 > W - 1 ? W - 1 : x0);
-    const int cx1 = x1 < 0 ? 0 : (x1 > W - 1 ? W - 1 : x1);
-    const int cy0 = y0 < 0 ? 0 : (y0 > H - 1 ? H - 1 : y0);
-    const int cy1 = y1 < 0 ? 0 : (y1 > H - 1 ? H - 1 : y1);
-    val_t v00 = LOAD(cy0 * W + cx0);
-    val_t v10 = LOAD(cy0 * W + cx1);
-    val_t v01 = LOAD(cy1 * W + cx0);
-    val_t v11 = LOAD(cy1 * W + cx1);
+    /* interior (a constant at each call): every lane's 2x2 neighbourhood is
+     * inside the image, so no clamping, no border and no tap selection */
+    if (!interior) {
+        const vi fin = (bx - bx == 0.0f) & (by - by == 0.0f);    /* finite */
+        const vf lox = TO_F(-2 - u), hix = TO_F(W + 1 - u);
+        const float loy = (float)(-2 - v), hiy = (float)(H + 1 - v);
+        bx = fin ? bx : lox;
+        by = fin ? by : (vf)(loy);
+        bx = bx < lox ? lox : (bx > hix ? hix : bx);
+        by = by < loy ? (vf)(loy) : (by > hiy ? (vf)(hiy) : by);
+    }
+    vi fx = TO_I(bx), fy = TO_I(by);                 /* floor without floor() */
+    fx -= (bx < TO_F(fx)) ? 1 : 0;
+    fy -= (by < TO_F(fy)) ? 1 : 0;
+    const vf wx = bx - TO_F(fx), wy = by - TO_F(fy);
+    const vi x0 = u + fx, y0 = v + fy, y1 = y0 + 1;
+    const vi cx = interior ? x0 : (x0 < 0 ? 0 : (x0 > W - 2 ? W - 2 : x0));
+    const vi cy0 = interior ? y0 : (y0 < 0 ? 0 : (y0 > H - 1 ? H - 1 : y0));
+    const vi cy1 = interior ? y1 : (y1 < 0 ? 0 : (y1 > H - 1 ? H - 1 : y1));
+    const vi first_is_b = x0 > W - 2;                /* tap x0 is the pair's 2nd pixel */
+    const vi second_is_a = x0 < 0;                   /* tap x0+1 is the pair's 1st pixel */
 #if BORDER == 0
-    const val_t bv = (val_t)(BORDER_VALUE);
-    const int ix0 = x0 == cx0, ix1 = x1 == cx1, iy0 = y0 == cy0, iy1 = y1 == cy1;
-    v00 = (ix0 && iy0) ? v00 : bv;
-    v10 = (ix1 && iy0) ? v10 : bv;
-    v01 = (ix0 && iy1) ? v01 : bv;
-    v11 = (ix1 && iy1) ? v11 : bv;
+    const vi in_x0 = (x0 >= 0) & (x0 < W), in_x1 = (x0 >= -1) & (x0 < W - 1);
+    const vi in_y0 = (y0 >= 0) & (y0 < H), in_y1 = (y0 >= -1) & (y0 < H - 1);
+    const vi m00 = in_x0 & in_y0, m10 = in_x1 & in_y0, m01 = in_x0 & in_y1, m11 = in_x1 & in_y1;
 #endif
-    const val_t top = v00 + wx * (v10 - v00);
-    const val_t bot = v01 + wx * (v11 - v01);
-    val_t out = top + wy * (bot - top);
-#if BORDER == 0
-    out = fin ? out : bv;
+    const vi I0 = (cy0 * W + cx) * CHANNELS;
+    const vi I1 = interior ? I0 + W * CHANNELS : (cy1 * W + cx) * CHANNELS;
+    const int first = v * W + ub;
+    __global pix_t *q = dst + first * CHANNELS;
+
+#if PAIR_LOADS && CHANNELS == 1 && DTYPE == 0
+    /* one 16-bit load per pair (x86: unaligned loads are fine, little endian) */
+    vi P0, P1;
+#define GATHER(i) LANE(P0, i) = *(__global const ushort *)(src + LANE(I0, i)); \
+                  LANE(P1, i) = *(__global const ushort *)(src + LANE(I1, i));
+    FOR_LANES(GATHER)
+#undef GATHER
+    CHANNEL(R, TO_F(P0 & 0xFF), TO_F(P0 >> 8), TO_F(P1 & 0xFF), TO_F(P1 >> 8))
+#elif PAIR_LOADS && CHANNELS == 4 && DTYPE == 0
+    /* one 64-bit load per pair of RGBA pixels */
+    vi XA, XB, YA, YB;
+#define GATHER(i) { const uint2 x_ = *(__global const uint2 *)(src + LANE(I0, i));       \
+                    const uint2 y_ = *(__global const uint2 *)(src + LANE(I1, i));       \
+                    LANE(XA, i) = as_int(x_.x); LANE(XB, i) = as_int(x_.y);              \
+                    LANE(YA, i) = as_int(y_.x); LANE(YB, i) = as_int(y_.y); }
+    FOR_LANES(GATHER)
+#undef GATHER
+#define BYTE(x, c) TO_F(((x) >> (8 * (c))) & 0xFF)
+    CHANNEL(R, BYTE(XA, 0), BYTE(XB, 0), BYTE(YA, 0), BYTE(YB, 0))
+    CHANNEL(G, BYTE(XA, 1), BYTE(XB, 1), BYTE(YA, 1), BYTE(YB, 1))
+    CHANNEL(B, BYTE(XA, 2), BYTE(XB, 2), BYTE(YA, 2), BYTE(YB, 2))
+    CHANNEL(A, BYTE(XA, 3), BYTE(XB, 3), BYTE(YA, 3), BYTE(YB, 3))
+#elif PAIR_LOADS && CHANNELS == 3 && DTYPE == 0
+    /* a pair of RGB pixels (6 bytes) as one 32-bit and one 16-bit load */
+    vi XL, XH, YL, YH;
+#define GATHER(i) LANE(XL, i) = as_int(*(__global const uint *)(src + LANE(I0, i)));      \
+                  LANE(XH, i) = *(__global const ushort *)(src + LANE(I0, i) + 4);       \
+                  LANE(YL, i) = as_int(*(__global const uint *)(src + LANE(I1, i)));      \
+                  LANE(YH, i) = *(__global const ushort *)(src + LANE(I1, i) + 4);
+    FOR_LANES(GATHER)
+#undef GATHER
+#define BYTE(x, c) TO_F(((x) >> (8 * (c))) & 0xFF)
+    CHANNEL(R, BYTE(XL, 0), BYTE(XL, 3), BYTE(YL, 0), BYTE(YL, 3))
+    CHANNEL(G, BYTE(XL, 1), BYTE(XH, 0), BYTE(YL, 1), BYTE(YH, 0))
+    CHANNEL(B, BYTE(XL, 2), BYTE(XH, 1), BYTE(YL, 2), BYTE(YH, 1))
+#else
+    /* portable: one load per tap value */
+    vf A0_0, B0_0, A1_0, B1_0, A0_1, B0_1, A1_1, B1_1;
+    vf A0_2, B0_2, A1_2, B1_2, A0_3, B0_3, A1_3, B1_3;
+#define LOAD_CH(i, c) LANE(A0_##c, i) = (float)p0_[c]; LANE(B0_##c, i) = (float)p0_[CHANNELS + c]; \
+                      LANE(A1_##c, i) = (float)p1_[c]; LANE(B1_##c, i) = (float)p1_[CHANNELS + c];
+#if CHANNELS == 1
+#define GATHER(i) { __global const pix_t *p0_ = src + LANE(I0, i), *p1_ = src + LANE(I1, i); \
+                    LOAD_CH(i, 0) }
+#elif CHANNELS == 3
+#define GATHER(i) { __global const pix_t *p0_ = src + LANE(I0, i), *p1_ = src + LANE(I1, i); \
+                    LOAD_CH(i, 0) LOAD_CH(i, 1) LOAD_CH(i, 2) }
+#else
+#define GATHER(i) { __global const pix_t *p0_ = src + LANE(I0, i), *p1_ = src + LANE(I1, i); \
+                    LOAD_CH(i, 0) LOAD_CH(i, 1) LOAD_CH(i, 2) LOAD_CH(i, 3) }
 #endif
-    return out;
+    FOR_LANES(GATHER)
+#undef GATHER
+    CHANNEL(R, A0_0, B0_0, A1_0, B1_0)
+#if CHANNELS > 1
+    CHANNEL(G, A0_1, B0_1, A1_1, B1_1)
+    CHANNEL(B, A0_2, B0_2, A1_2, B1_2)
+#endif
+#if CHANNELS > 3
+    CHANNEL(A, A0_3, B0_3, A1_3, B1_3)
+#endif
+#endif
+
+    /* the stores */
+#if CHANNELS == 1
+#if VW > 1
+    if ((first & (VW - 1)) == 0) {                   /* aligned: one vector store */
+        *(__global vpix *)q = R;
+        return;
+    }
+#endif
+#define STORE(i) q[i] = LANE(R, i);
+    FOR_LANES(STORE)
+#undef STORE
+#elif CHANNELS == 4
+#define STORE(i) *(__global pix4 *)(q + 4 * i) = (pix4)(LANE(R, i), LANE(G, i), LANE(B, i), LANE(A, i));
+    FOR_LANES(STORE)
+#undef STORE
+#else
+#if VW > 1
+    if ((first & (VW - 1)) == 0) {                   /* aligned: three interleaved vector stores */
+#if VW == 4
+        *(__global vpix *)(q) = (vpix)(LANE(R, 0), LANE(G, 0), LANE(B, 0), LANE(R, 1));
+        *(__global vpix *)(q + 4) = (vpix)(LANE(G, 1), LANE(B, 1), LANE(R, 2), LANE(G, 2));
+        *(__global vpix *)(q + 8) = (vpix)(LANE(B, 2), LANE(R, 3), LANE(G, 3), LANE(B, 3));
+#else
+        *(__global vpix *)(q) = (vpix)(LANE(R, 0), LANE(G, 0), LANE(B, 0), LANE(R, 1),
+                                       LANE(G, 1), LANE(B, 1), LANE(R, 2), LANE(G, 2));
+        *(__global vpix *)(q + 8) = (vpix)(LANE(B, 2), LANE(R, 3), LANE(G, 3), LANE(B, 3),
+                                           LANE(R, 4), LANE(G, 4), LANE(B, 4), LANE(R, 5));
+        *(__global vpix *)(q + 16) = (vpix)(LANE(G, 5), LANE(B, 5), LANE(R, 6), LANE(G, 6),
+                                            LANE(B, 6), LANE(R, 7), LANE(G, 7), LANE(B, 7));
+#endif
+        return;
+    }
+#endif
+#define STORE(i) q[3 * i] = LANE(R, i); q[3 * i + 1] = LANE(G, i); q[3 * i + 2] = LANE(B, i);
+    FOR_LANES(STORE)
+#undef STORE
+#endif
 }
 
 /* ---------------------------------------------------------------- kernels */
 
-/* Undistort one image: dst (H x W x CHANNELS) from src (same size). */
+/* Work items past the edge (the global size is rounded up to whole
+ * work-groups) redo the last pixels of the row / the last row and store the
+ * same values: no branches. */
+#define ROW_AND_COLUMNS                                         \
+    const int v0 = get_global_id(1);                            \
+    const int v = v0 < H ? v0 : H - 1;                          \
+    const int ub0 = (int)get_global_id(0) * VW;                 \
+    const int ub = ub0 > W - VW ? W - VW : ub0;                 \
+    const vi u = ub + LANES
+
+/* Undistort one image: dst (H x W x CHANNELS) from src (same size, W >= max(2, VW)). */
 __kernel void KNAME(DTNAME, CHANNELS)(__global const pix_t *restrict src,
                                       __global pix_t *restrict dst,
                                       const int W, const int H)
 {
-    const int u0 = get_global_id(0) * PX_PER_ITEM;
-    const int v = get_global_id(1);
-    if (v >= H)
-        return;
-    for (int k = 0; k < PX_PER_ITEM; ++k) {
-        const int u = u0 + k;
-        if (u < W) {
-            float bx, by;
-            source_offset(u, v, &bx, &by);
-            const val_t val = sample(src, W, H, u, v, bx, by);
-            STORE(v * W + u, val);
-        }
-    }
+    ROW_AND_COLUMNS;
+    vf bx, by;
+    source_offset(u, v, &bx, &by);
+    /* the common case first: every lane's 2x2 neighbourhood inside (NaN: not) */
+    const vi in = (bx >= TO_F(-u)) & (bx < TO_F(W - 1 - u)) &
+                  (by >= (float)(-v)) & (by < (float)(H - 1 - v));
+    if (ALL_LANES(in))
+        sample_store(src, dst, W, H, u, v, ub, bx, by, 1);
+    else
+        sample_store(src, dst, W, H, u, v, ub, bx, by, 0);
 }
 
-/* The source positions the undistort kernel samples, as float32 maps. */
+/* The source positions the undistort kernel samples, as float32 maps (W >= VW). */
 __kernel void maps(__global float *restrict map_x, __global float *restrict map_y,
                    const int W, const int H)
 {
-    const int u = get_global_id(0);
-    const int v = get_global_id(1);
-    if (u >= W || v >= H)
-        return;
-    float bx, by;
+    ROW_AND_COLUMNS;
+    vf bx, by;
     source_offset(u, v, &bx, &by);
-    map_x[v * W + u] = (float)u + bx;
-    map_y[v * W + u] = (float)v + by;
+    const vf mx = TO_F(u) + bx, my = (float)v + by;
+    const int first = v * W + ub;
+    __global float *qx = map_x + first, *qy = map_y + first;
+#if VW > 1
+    if ((first & (VW - 1)) == 0) {
+        *(__global vf *)qx = mx;
+        *(__global vf *)qy = my;
+        return;
+    }
+#endif
+#define STORE(i) qx[i] = LANE(mx, i); qy[i] = LANE(my, i);
+    FOR_LANES(STORE)
+#undef STORE
 }

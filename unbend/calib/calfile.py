@@ -23,12 +23,58 @@ fitted (R3P2, ``same`` framing) when first needed.
 Loading validates every field; any problem is a :class:`CalibrationError`
 whose message names the file and the field.  Saving writes a temporary file
 in the destination directory and renames it, so a file is never half-written.
+
+Validation rules beyond the shape above:
+
+* every number anywhere in the document (``fit`` and extra keys included)
+  must be finite: ``NaN``/``Infinity`` tokens and literals that overflow a
+  float64 (``1e400``) are rejected, naming the field;
+* nesting deeper than :data:`MAX_DEPTH` levels is rejected (so loading,
+  saving and re-saving never recurse without bound);
+* a gain object holds ``kind`` and exactly that kind's parameters; a
+  parameter of another kind is rejected (it would silently do nothing);
+  unknown keys inside ``forward``/``inverse``/``domain`` are ignored (and
+  not written back); extra top-level keys are kept.
+* Large finite values (``1e308``) are accepted: the file holds float64
+  pixel-unit coefficients, and whether a coefficient can be represented in a
+  kernel's float32 depends on the normalisation the engine applies
+  (``BrownModel.normalised``), so the engine checks the values it actually
+  uses when it generates code, not this loader.
+
+Model kinds (a compatible extension of ``unbend-calibration/1``)
+-----------------------------------------------------------------
+
+``forward`` may carry ``"kind"``: ``"brown"`` (the default when absent: the
+shape above, unchanged) or ``"opencv"``, OpenCV's pinhole distortion model
+(:mod:`unbend.calib.opencv_model`)::
+
+    "forward": {"kind": "opencv",
+                "camera_matrix": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+                "dist_coeffs": [k1, k2, p1, p2, k3, ...],
+                "new_camera_matrix": [[fx', 0, cx'], [0, fy', cy'], [0, 0, 1]]}
+
+``dist_coeffs`` has 4, 5, 8, 12 or 14 values in OpenCV's order (``k1, k2,
+p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4[, taux, tauy]]]]``, normalised
+units, ``taux``/``tauy`` in radians); ``new_camera_matrix`` is the camera
+matrix of the corrected image (default ``camera_matrix``).  Camera matrices
+must be plain pinhole matrices (``fx, fy > 0``, zero skew, last row
+``[0, 0, 1]``).  Such a file has no ``inverse``: the undistorted ->
+distorted direction is OpenCV's own closed form, exactly what
+``cv2.initUndistortRectifyMap`` evaluates, so nothing is fitted (an
+``inverse`` key is rejected; ``inverse.kind``, if given, must be ``brown``).
+Brown fields (``centre``, ``radial``, ``tangential``, ``gain``) in an
+``opencv`` forward object are rejected.  Loaded, ``Calibration.opencv`` is
+the :class:`~unbend.calib.opencv_model.OpenCVModel` (and ``forward`` is the
+same object, ``inverse`` is None); :meth:`Calibration.inverse_for` raises
+:class:`CalibrationError` for it, so Brown-only code fails with a clear
+message.  For Brown files ``opencv`` is None and nothing else changes.
 """
 from __future__ import annotations
 
 import json
 import math
 import os
+import reprlib
 import tempfile
 import threading
 from dataclasses import dataclass, field
@@ -38,12 +84,17 @@ from typing import Any
 from .._validate import finite_float, image_size as _image_size
 from ..errors import CalibrationError
 from .model import GAIN_PARAMS, BrownModel, Gain
+from .opencv_model import OpenCVModel
 
 __all__ = ["FORMAT", "Calibration", "load_calibration", "save_calibration", "calibration_from_dict"]
 
 FORMAT = "unbend-calibration/1"
 MAX_FILE_BYTES = 16 * 1024 * 1024
 MAX_TERMS = 9
+#: Deepest nesting of objects/lists accepted anywhere in a document.
+MAX_DEPTH = 64
+#: Values of ``forward.kind`` (absent means ``brown``).
+MODEL_KINDS = ("brown", "opencv")
 
 
 @dataclass
@@ -54,6 +105,10 @@ class Calibration:
     and is valid on ``domain`` (``{"framing": ..., "scale": ...}``).  Use
     :meth:`inverse_for` to get an inverse for another framing: it refits
     (linear, fast) rather than extrapolating.
+
+    ``opencv`` is set (an :class:`~unbend.calib.opencv_model.OpenCVModel`)
+    for calibrations of kind ``opencv``; ``forward`` is then the same object
+    and ``inverse`` None (OpenCV's model is its own closed-form inverse).
     """
 
     image_size: tuple[int, int]
@@ -63,6 +118,7 @@ class Calibration:
     fit: dict = field(default_factory=dict)
     source: str | None = None
     extra: dict = field(default_factory=dict)
+    opencv: OpenCVModel | None = None
     _inverse_cache: dict = field(default_factory=dict, repr=False, compare=False)
     _lock: Any = field(default_factory=threading.Lock, repr=False, compare=False)
 
@@ -75,6 +131,11 @@ class Calibration:
         """
         from .inverse import fit_inverse
 
+        if self.opencv is not None:
+            raise CalibrationError(
+                f"{self.source or '<calibration>'}: forward.kind 'opencv': this calibration has no "
+                f"Brown inverse to fit; its undistorted -> distorted map is OpenCV's closed form "
+                f"(Calibration.opencv: distort(), maps())")
         if spec is None and self.inverse is not None and self.domain.get("framing") == framing:
             return self.inverse, dict(self.domain)
         if spec is None:
@@ -90,9 +151,13 @@ class Calibration:
         return hit
 
     def to_dict(self) -> dict:
-        out: dict = dict(self.extra)
+        out: dict = _jsonable(dict(self.extra))
         out["format"] = FORMAT
         out["image_size"] = [int(self.image_size[0]), int(self.image_size[1])]
+        if self.opencv is not None:
+            out["forward"] = self.opencv.to_dict()
+            out["fit"] = _jsonable(self.fit)
+            return out
         out["forward"] = self.forward.to_dict()
         if self.inverse is not None:
             inv = self.inverse.to_dict()
@@ -111,6 +176,8 @@ def _spec_name(model: BrownModel) -> str:
 
 def _jsonable(obj):
     """Make ``fit`` statistics JSON-safe (non-finite floats become None)."""
+    if type(obj) is float:  # the common case, fast
+        return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -124,17 +191,65 @@ def _jsonable(obj):
     except (TypeError, ValueError):
         return str(obj)
     if float(f).is_integer() and hasattr(obj, "dtype") and obj.dtype.kind in "iu":
-        return int(f)
+        return int(obj)  # int(f) would round integers beyond 2**53
     return f if math.isfinite(f) else None
 
 
 # --------------------------------------------------------------- validation
+class _Constant:
+    """A ``NaN``/``Infinity``/``-Infinity`` token read from the JSON text.
+
+    Kept (instead of failing inside the parser) so that validation can name
+    the field that holds it; it is never a valid value."""
+
+    __slots__ = ("name",)
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def __repr__(self) -> str:
+        return self.name
+
+
+def _check_tree(ctx: "_Ctx", doc: dict) -> None:
+    """Reject non-finite numbers and over-deep nesting anywhere in ``doc``.
+
+    Iterative (no recursion), so any document the JSON parser accepted is
+    checked without a RecursionError; paths are only built for containers
+    and offending values, so long lists of numbers are cheap."""
+    stack = [(doc, "", 0)]
+    while stack:
+        value, where, depth = stack.pop()
+        if depth >= MAX_DEPTH:
+            top = where if len(where) <= 60 else where[:57] + "..."
+            raise CalibrationError(f"{ctx.source}: {top or 'document'}: expected at most "
+                                   f"{MAX_DEPTH} levels of nesting, got deeper")
+        is_dict = isinstance(value, dict)
+        for k, v in (value.items() if is_dict else enumerate(value)):
+            if isinstance(v, float):
+                if math.isfinite(v):
+                    continue
+            elif not isinstance(v, (dict, list, _Constant)):
+                continue
+            w = (f"{where}.{k}" if where else str(k)) if is_dict else f"{where}[{k}]"
+            if isinstance(v, (dict, list)):
+                stack.append((v, w, depth + 1))
+            elif isinstance(v, _Constant):
+                raise ctx.err(w, "a finite number (NaN and Infinity are not allowed)", v)
+            else:
+                raise ctx.err(w, "a finite number", v)
+
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxdict, _REPR.maxstring, _REPR.maxother = 3, 6, 4, 60, 60
+
+
 class _Ctx:
     def __init__(self, source: str | None):
         self.source = source or "<calibration>"
 
     def err(self, where: str, expected: str, got: Any) -> CalibrationError:
-        text = repr(got)
+        text = _REPR.repr(got)  # bounded: safe on huge or deeply nested values
         if len(text) > 80:
             text = text[:77] + "..."
         return CalibrationError(f"{self.source}: {where}: expected {expected}, got {text}")
@@ -174,14 +289,36 @@ def _model(ctx: _Ctx, d: Any, where: str) -> BrownModel:
         raise ctx.err(f"{where}.tangential", "[] or at least two values [P1, P2, ...]", d["tangential"])
     g = ctx.obj(d["gain"], f"{where}.gain")
     kind = g.get("kind")
-    if kind not in GAIN_PARAMS:
+    if not isinstance(kind, str) or kind not in GAIN_PARAMS:
         raise ctx.err(f"{where}.gain.kind", "one of " + ", ".join(GAIN_PARAMS), kind)
     params = {}
     for name in GAIN_PARAMS[kind]:
         if name not in g:
             raise CalibrationError(f"{ctx.source}: {where}.gain.{name}: missing (gain kind {kind!r})")
         params[name] = ctx.number(g[name], f"{where}.gain.{name}")
+    for name in g:
+        if name != "kind" and name not in GAIN_PARAMS[kind]:
+            raise CalibrationError(
+                f"{ctx.source}: {where}.gain.{name}: not a parameter of gain kind {kind!r} "
+                f"(expected only {', '.join(GAIN_PARAMS[kind]) or 'kind'})")
     return BrownModel(tuple(centre), tuple(radial), tuple(tang), Gain(kind, params))
+
+
+def _kind(ctx: _Ctx, d: Any, where: str) -> str:
+    """``d["kind"]`` of a forward/inverse object (``brown`` when absent)."""
+    if not isinstance(d, dict) or "kind" not in d:
+        return "brown"
+    kind = d["kind"]
+    if not isinstance(kind, str) or kind not in MODEL_KINDS:
+        raise ctx.err(f"{where}.kind", "one of " + ", ".join(MODEL_KINDS), kind)
+    return kind
+
+
+def _opencv_model(ctx: _Ctx, d: dict, where: str) -> OpenCVModel:
+    from .opencv_model import model_from_dict
+
+    return model_from_dict(d, where, ctx.err,
+                           lambda f: CalibrationError(f"{ctx.source}: {f}: missing"))
 
 
 def calibration_from_dict(d: Any, source: str | None = None) -> Calibration:
@@ -191,6 +328,7 @@ def calibration_from_dict(d: Any, source: str | None = None) -> Calibration:
     fmt = d.get("format")
     if fmt != FORMAT:
         raise ctx.err("format", repr(FORMAT), fmt)
+    _check_tree(ctx, d)
     if "image_size" not in d:
         raise CalibrationError(f"{ctx.source}: image_size: missing")
     try:
@@ -200,10 +338,24 @@ def calibration_from_dict(d: Any, source: str | None = None) -> Calibration:
                       d["image_size"]) from None
     if "forward" not in d:
         raise CalibrationError(f"{ctx.source}: forward: missing")
+    if _kind(ctx, d["forward"], "forward") == "opencv":
+        opencv = _opencv_model(ctx, d["forward"], "forward")
+        if d.get("inverse") is not None:
+            raise ctx.err("inverse", "no inverse with forward.kind 'opencv' (OpenCV's model is its "
+                          "own closed-form undistorted -> distorted map)", d["inverse"])
+        fit = d.get("fit", {})
+        if not isinstance(fit, dict):
+            raise ctx.err("fit", "an object", fit)
+        extra = {k: v for k, v in d.items() if k not in ("format", "image_size", "forward", "inverse", "fit")}
+        return Calibration(size, opencv, None, {"framing": "same", "scale": 1.0}, fit, source, extra,
+                           opencv=opencv)
     forward = _model(ctx, d["forward"], "forward")
     inverse = None
     domain = {"framing": "same", "scale": 1.0}
     if "inverse" in d and d["inverse"] is not None:
+        if _kind(ctx, d["inverse"], "inverse") != "brown":
+            raise ctx.err("inverse.kind", "'brown' (an OpenCV model goes in forward, with no "
+                          "inverse)", d["inverse"]["kind"])
         inverse = _model(ctx, d["inverse"], "inverse")
         inv = d["inverse"]
         if "domain" in inv:
@@ -242,20 +394,19 @@ def load_calibration(path) -> Calibration:
     if st.st_size > MAX_FILE_BYTES:
         raise CalibrationError(f"{src}: file is {st.st_size} bytes; a calibration is at most {MAX_FILE_BYTES}")
     try:
-        text = p.read_text(encoding="utf-8")
+        with open(p, "rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)  # bounded even if the file grows meanwhile
+        if len(data) > MAX_FILE_BYTES:
+            raise CalibrationError(f"{src}: file is over {MAX_FILE_BYTES} bytes, the most a "
+                                   f"calibration may be")
+        text = data.decode("utf-8")
     except (OSError, UnicodeDecodeError) as e:
         raise CalibrationError(f"{src}: cannot read: {e}") from None
     try:
-        doc = json.loads(text, parse_constant=_reject_constant)
-    except CalibrationError as e:
-        raise CalibrationError(f"{src}: {e}") from None
+        doc = json.loads(text, parse_constant=_Constant)
     except (ValueError, RecursionError) as e:
         raise CalibrationError(f"{src}: not valid JSON: {e}") from None
     return calibration_from_dict(doc, src)
-
-
-def _reject_constant(name):
-    raise CalibrationError(f"non-standard JSON constant {name} (NaN and Infinity are not allowed)")
 
 
 def save_calibration(cal: Calibration, path) -> None:
@@ -269,8 +420,13 @@ def atomic_write_text(path, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file in the same directory."""
     p = Path(path)
     directory = p.parent if str(p.parent) else Path(".")
+    try:  # keep the mode of the file we replace; a new file gets 0666 & ~umask
+        mode = os.stat(p).st_mode & 0o7777
+    except OSError:
+        mode = 0o666 & ~_umask()
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=directory)
     try:
+        os.chmod(tmp, mode)  # mkstemp creates 0600
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
             f.flush()
@@ -282,3 +438,14 @@ def atomic_write_text(path, text: str) -> None:
         except OSError:
             pass
         raise
+
+
+_umask_lock = threading.Lock()
+
+
+def _umask() -> int:
+    """The process umask (read by setting and restoring it, under a lock)."""
+    with _umask_lock:
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return mask

@@ -74,6 +74,11 @@ def framing_scale(forward: BrownModel, size, framing: str = "same") -> float:
         return 1.0
     w, h = int(size[0]), int(size[1])
     cx, cy = forward.centre
+    if not (0.0 <= cx <= w - 1.0 and 0.0 <= cy <= h - 1.0):
+        # scaling about a centre off the frame cannot frame it (for 'fit' the
+        # bounds below would only be one-sided and the result silently wrong)
+        raise CalibrationError(f"framing {framing!r}: the distortion centre ({cx:g}, {cy:g}) "
+                               f"lies outside the {w}x{h} frame")
     if framing == "fit":
         bx, by = _edge_points(size)
         ux, uy = forward.apply(bx, by)
@@ -301,6 +306,10 @@ def mapping_error(inverse: BrownModel, forward: BrownModel, size, scale: float =
     px, py = px[::stride, ::stride], py[::stride, ::stride]
     if reference is None:
         res = invert(forward, px, py)
+        if res.n_failed:  # an error against a non-converged "exact" inverse means nothing
+            raise ConvergenceError(
+                f"mapping_error: the forward model does not invert at {res.n_failed} of "
+                f"{res.converged.size} pixels (e.g. undistorted {res.failed_points(px, py)})")
         rx, ry = res.x, res.y
     else:
         rx, ry = reference

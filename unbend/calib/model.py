@@ -83,7 +83,7 @@ class Gain:
     params: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self):
-        if self.kind not in GAIN_PARAMS:
+        if not isinstance(self.kind, str) or self.kind not in GAIN_PARAMS:
             fail("gain.kind", "one of " + ", ".join(GAIN_KINDS), self.kind)
         names = GAIN_PARAMS[self.kind]
         given = dict(self.params)
@@ -101,7 +101,7 @@ class Gain:
     @classmethod
     def unity(cls, kind: str = "none") -> "Gain":
         """The gain of ``kind`` whose value is 1 everywhere."""
-        if kind not in GAIN_UNITY:
+        if not isinstance(kind, str) or kind not in GAIN_UNITY:
             fail("gain kind", "one of " + ", ".join(GAIN_KINDS), kind)
         return cls(kind, GAIN_UNITY[kind])
 
@@ -156,7 +156,7 @@ class Gain:
         return out
 
 
-_NAME_RE = re.compile(r"^R(\d*)(?:P(\d+))?(DC)?$")
+_NAME_RE = re.compile(r"^R([0-9]*)(?:P([0-9]+))?(DC)?$")  # ASCII digits only
 
 
 @dataclass(frozen=True)
@@ -205,7 +205,7 @@ def parse_model_name(name: str) -> ModelSpec:
     p = int(m.group(2)) if m.group(2) else 0
     if n < 1:
         fail("model name", "at least one radial term", name)
-    if p == 1:
+    if m.group(2) is not None and p < 2:
         fail("model name", "P<m> with m >= 2 (a one-term tangential model does not exist)", name)
     return ModelSpec(n, p, bool(m.group(3)))
 
@@ -228,7 +228,10 @@ class BrownModel:
     gain: Gain = field(default_factory=Gain)
 
     def __post_init__(self):
-        c = tuple(self.centre)
+        try:
+            c = tuple(self.centre)
+        except TypeError:
+            c = ()
         if len(c) != 2:
             fail("centre", "[xc, yc]", self.centre)
         object.__setattr__(self, "centre", (finite_float(c[0], "centre[0]"),

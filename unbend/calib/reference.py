@@ -69,9 +69,15 @@ def invert(model: BrownModel, tx, ty, x0=None, y0=None, tol: float = 1e-10,
     max_iter : iteration limit.
 
     A step that increases a point's residual is halved (up to 30 times), so
-    the iteration does not run away near a fold.  Points whose residual is
-    still above ``tol`` after ``max_iter`` iterations are reported in
-    ``converged`` (False) rather than raised.
+    the iteration does not run away near a fold; a point for which even the
+    smallest step does not reduce the residual is stuck (at a fold, where the
+    Jacobian is singular) and is given up at once.  Points whose residual is
+    still above ``tol`` after ``max_iter`` iterations, stuck points, and
+    solutions where the map folds over (Jacobian determinant <= 0: not a
+    local inverse) are reported in ``converged`` (False) rather than raised.
+    Note that beyond a fold a polynomial model can have a second, "reflected"
+    preimage with a positive determinant; that one is a genuine solution of
+    ``model(x, y) = t`` and is reported as converged.
     """
     tx = np.asarray(tx, dtype=np.float64)
     ty = np.asarray(ty, dtype=np.float64)
@@ -100,14 +106,15 @@ def invert(model: BrownModel, tx, ty, x0=None, y0=None, tol: float = 1e-10,
         err = np.hypot(ex, ey)
         residual[active] = err
         done = err <= tol
-        converged[active[done]] = True
+        a, b, c, d = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]
+        det = a * d - b * c
+        converged[active[done & (det > 0)]] = True
         keep = ~done
         active = active[keep]
         if active.size == 0:
             break
         ax, ay, ex, ey, err = ax[keep], ay[keep], ex[keep], ey[keep], err[keep]
-        a, b, c, d = J[keep, 0, 0], J[keep, 0, 1], J[keep, 1, 0], J[keep, 1, 1]
-        det = a * d - b * c
+        a, b, c, d, det = a[keep], b[keep], c[keep], d[keep], det[keep]
         with np.errstate(divide="ignore", invalid="ignore"):
             sx = (d * ex - b * ey) / det
             sy = (-c * ex + a * ey) / det
@@ -116,24 +123,30 @@ def invert(model: BrownModel, tx, ty, x0=None, y0=None, tol: float = 1e-10,
         sy[bad] = ey[bad]
         step = np.ones_like(sx)
         nx, ny = ax - sx, ay - sy
-        for _ in range(30):  # backtracking on points whose residual grew
+        stuck = np.zeros(active.size, dtype=bool)
+        for k in range(31):  # backtracking on points whose residual grew
             gx, gy = model.apply(nx, ny)
             nerr = np.hypot(gx - tx[active], gy - ty[active])
-            worse = ~(nerr <= err) & (err > tol)
+            worse = ~(nerr <= err)
             if not worse.any():
+                break
+            if k == 30:  # no step of 2^-30 or more helps: stuck
+                stuck = worse
                 break
             step[worse] *= 0.5
             nx = np.where(worse, ax - step * sx, nx)
             ny = np.where(worse, ay - step * sy, ny)
-        x[active] = nx
-        y[active] = ny
+        x[active] = np.where(stuck, ax, nx)
+        y[active] = np.where(stuck, ay, ny)
+        active = active[~stuck]
     else:
         # final residual check after the last update
         if active.size:
-            fx, fy = model.apply(x[active], y[active])
+            fx, fy, J = model.apply_with_jacobian(x[active], y[active])
             err = np.hypot(fx - tx[active], fy - ty[active])
+            det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
             residual[active] = err
-            converged[active[err <= tol]] = True
+            converged[active[(err <= tol) & (det > 0)]] = True
     good = converged
     max_res = float(residual[good].max()) if good.any() else float("inf")
     return InverseResult(x.reshape(shape), y.reshape(shape), good.reshape(shape), it, max_res)
@@ -204,8 +217,10 @@ def remap_bilinear(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray,
     mx = np.asarray(map_x, dtype=np.float64)
     my = np.asarray(map_y, dtype=np.float64)
     finite = np.isfinite(mx) & np.isfinite(my)
-    mx = np.where(finite, mx, -2.0)
-    my = np.where(finite, my, -2.0)
+    # NaN has no side: send it off the top-left corner; +-inf is clamped
+    # below like any far-away position (replicate then takes that edge).
+    mx = np.where(np.isnan(mx), -2.0, mx)
+    my = np.where(np.isnan(my), -2.0, my)
     # keep far-away positions representable as ints
     mx = np.clip(mx, -2.0, w + 1.0)
     my = np.clip(my, -2.0, h + 1.0)
@@ -234,9 +249,12 @@ def remap_bilinear(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray,
 
 def to_dtype(values: np.ndarray, dtype) -> np.ndarray:
     """Convert float64 samples to ``dtype``: round half up (to nearest) and
-    saturate for integer types (as the kernels do), plain cast for floats."""
+    saturate for integer types (as the kernels do), plain cast for floats.
+    NaN becomes 0 for integer types (OpenCL ``convert_<int>_sat`` semantics)."""
     dtype = np.dtype(dtype)
+    values = np.asarray(values, dtype=np.float64)
     if dtype.kind in "ui":
         info = np.iinfo(dtype)
+        values = np.where(np.isnan(values), 0.0, values)
         return np.clip(np.floor(values + 0.5), info.min, info.max).astype(dtype)
     return values.astype(dtype)

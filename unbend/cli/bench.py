@@ -1,0 +1,73 @@
+"""``unbend bench``: unbend beside OpenCV, the §5.1 ablations and the copy floor.
+
+The method is in ``bench/README.md`` and :mod:`unbend.workflows.bench`.
+Prints Markdown tables to stdout; ``--json`` writes the full report.
+"""
+from __future__ import annotations
+
+import sys
+
+from ._common import add_device_option
+
+
+def add_arguments(p) -> None:
+    """The bench options (shared with ``bench/run_bench.py``)."""
+    from ..workflows.bench import CASES, DEFAULT_CASES
+
+    p.add_argument("--sizes", default=None, metavar="WxH[,WxH[:CASE+CASE]]",
+                   help="frame sizes, comma separated; a size may carry its own cases after ':' "
+                        "joined by '+' (default 1920x1080,3840x2160; --quick: 320x240)")
+    p.add_argument("--cases", default=",".join(DEFAULT_CASES), metavar="CASE[,CASE]",
+                   help=f"pixel types (default %(default)s; known: {', '.join(CASES)})")
+    p.add_argument("--repeats", type=int, default=None, metavar="N",
+                   help="timed rounds, every method once per round (default 20; --quick: 3)")
+    p.add_argument("--warmup", type=int, default=None, metavar="N",
+                   help="untimed rounds first (default 3; --quick: 1)")
+    p.add_argument("--json", default=None, metavar="OUT", help="write the full report (JSON) here")
+    p.add_argument("--markdown", default=None, metavar="OUT", help="also write the tables here")
+    p.add_argument("--quick", action="store_true",
+                   help="a smoke run: small default size, few rounds (timings mean little)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    add_device_option(p)
+
+
+def add_parser(sub, verb):
+    p = sub.add_parser(
+        verb, help="time unbend against cv2.remap / cv2.undistort and the copy floor",
+        description="Time the OpenCL engine (kernel-only and NumPy in/out) beside cv2.remap "
+                    "(CV_32FC1 and CV_16SC2 maps), cv2.undistort and cv2.UMat remap on the same "
+                    "input in the same process, interleaved; the lookup-table and per-pixel "
+                    "Newton methods of thesis §5.1 as ablation kernels with their accuracy; "
+                    "and the copy-bandwidth floor. Median and IQR of every figure.")
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from ..errors import UnbendError
+    from ..workflows.bench import format_markdown, parse_cases, parse_sizes, run_bench, write_json
+
+    try:
+        cases = parse_cases(args.cases)
+        sizes = parse_sizes(args.sizes, cases) if args.sizes else None
+    except ValueError as e:
+        raise UnbendError(str(e)) from None
+    for out in (args.json, args.markdown):
+        if out and not Path(out).resolve().parent.is_dir():
+            raise UnbendError(f"{out}: directory {Path(out).parent} does not exist")
+    if (args.repeats is not None and args.repeats < 1) or (args.warmup is not None and args.warmup < 0):
+        raise UnbendError("--repeats must be >= 1 and --warmup >= 0")
+    say = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    report = run_bench(sizes=sizes, cases=cases, repeats=args.repeats, warmup=args.warmup,
+                       device=args.device, quick=args.quick, progress=say)
+    text = format_markdown(report)
+    if args.json:
+        write_json(report, args.json)
+    if args.markdown:
+        tmp = Path(args.markdown + ".tmp")
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(args.markdown)
+    sys.stdout.write(text)
+    return 0

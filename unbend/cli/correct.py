@@ -65,6 +65,12 @@ def add_parser(sub, verb):
                    help="JPEG output quality 0..100 (default %(default)s)")
     p.add_argument("--skip-existing", action="store_true",
                    help="leave outputs that already exist (resume an interrupted run)")
+    p.add_argument("--dask", default=None, metavar="ADDRESS",
+                   help="run on Dask workers: a scheduler address (tcp://host:8786), a scheduler "
+                        "file, or local[:N] for a local cluster of N worker processes (needs "
+                        "pip install 'unbend[dask]'; paths must be shared by all workers)")
+    p.add_argument("--chunk-size", type=_positive_int, default=None, metavar="N",
+                   help="files per Dask task (with --dask; default 8)")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
@@ -85,12 +91,20 @@ def run(args) -> int:
         bar.update(1, note="" if result.status != "failed" else f"failed: {result.path}")
 
     interrupted = False
+    common = dict(framing=args.framing, border=args.border, border_value=args.border_value,
+                  refine=args.refine, skip_existing=args.skip_existing,
+                  jpeg_quality=args.jpeg_quality, recursive=args.recursive, progress=progress,
+                  device=args.device)
     try:
-        rep = correct_files(args.images, args.calibration, args.output, framing=args.framing,
-                            border=args.border, border_value=args.border_value,
-                            refine=args.refine, jobs=args.jobs, skip_existing=args.skip_existing,
-                            jpeg_quality=args.jpeg_quality, recursive=args.recursive,
-                            progress=progress, device=args.device)
+        if args.dask is not None:
+            from ..dask import DEFAULT_CHUNK_SIZE, correct_files as dask_correct_files
+
+            rep = dask_correct_files(args.images, args.calibration, args.output,
+                                     address=args.dask,
+                                     chunk_size=args.chunk_size or DEFAULT_CHUNK_SIZE, **common)
+        else:
+            rep = correct_files(args.images, args.calibration, args.output, jobs=args.jobs,
+                                **common)
     except BatchInterrupted as e:
         rep = e.report
         interrupted = True

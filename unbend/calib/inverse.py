@@ -48,6 +48,10 @@ __all__ = [
 
 FRAMINGS = ("same", "fit", "fill")
 
+#: The parameter of each gain kind that only scales the gain (held at 1 in
+#: the inverse fit, where it would be redundant with the K terms).
+_GAIN_OFFSET = {"zero-order": "b", "first-order": "c", "sine": "b"}
+
 
 def _edge_points(size, n_per_side: int | None = None):
     """Points along the border of a ``W x H`` frame (pixel centres)."""
@@ -253,10 +257,30 @@ def fit_inverse(forward: BrownModel, size, framing: str = "same", spec: ModelSpe
 
     n_hi = max(spec.n_tangential - 2, 0)
     base_gain = forward.gain if forward.gain.kind == gain_kind else Gain.unity(gain_kind)
-    g0 = base_gain.vector()
+    # The offset of the zero-order, first-order and sine gains only rescales
+    # the K terms (f K = (f/offset)(offset K)), so it is held at 1 and the
+    # other gain parameters are divided by it: the fit stays well posed.
+    offset = _GAIN_OFFSET.get(gain_kind)
+    full = base_gain.vector()
+    names = list(base_gain.names)
+    if offset is not None:
+        o = base_gain.params[offset]
+        o = o if abs(o) > 1e-12 else 1.0
+        for i, nm in enumerate(names):
+            if nm in ("a",) or (nm == offset):
+                full[i] = full[i] / o
+        free = [i for i, nm in enumerate(names) if nm != offset]
+    else:
+        free = list(range(len(names)))
+    g0 = full[free]
+
+    def gain_of(tg):
+        v = full.copy()
+        v[free] = tg
+        return base_gain.with_vector(v)
 
     def solve(theta):
-        gn = base_gain.with_vector(theta[: g0.size]) if g0.size else base_gain
+        gn = gain_of(theta[: g0.size]) if full.size else base_gain
         hi = theta[g0.size:] if spec.n_tangential else None
         A = _design(xi, yi, spec.n_radial, gn, hi)
         beta, *_ = np.linalg.lstsq(A, b, rcond=None)

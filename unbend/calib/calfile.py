@@ -40,6 +40,34 @@ Validation rules beyond the shape above:
   kernel's float32 depends on the normalisation the engine applies
   (``BrownModel.normalised``), so the engine checks the values it actually
   uses when it generates code, not this loader.
+
+Model kinds (a compatible extension of ``unbend-calibration/1``)
+-----------------------------------------------------------------
+
+``forward`` may carry ``"kind"``: ``"brown"`` (the default when absent: the
+shape above, unchanged) or ``"opencv"``, OpenCV's pinhole distortion model
+(:mod:`unbend.calib.opencv_model`)::
+
+    "forward": {"kind": "opencv",
+                "camera_matrix": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+                "dist_coeffs": [k1, k2, p1, p2, k3, ...],
+                "new_camera_matrix": [[fx', 0, cx'], [0, fy', cy'], [0, 0, 1]]}
+
+``dist_coeffs`` has 4, 5, 8, 12 or 14 values in OpenCV's order (``k1, k2,
+p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4[, taux, tauy]]]]``, normalised
+units, ``taux``/``tauy`` in radians); ``new_camera_matrix`` is the camera
+matrix of the corrected image (default ``camera_matrix``).  Camera matrices
+must be plain pinhole matrices (``fx, fy > 0``, zero skew, last row
+``[0, 0, 1]``).  Such a file has no ``inverse``: the undistorted ->
+distorted direction is OpenCV's own closed form, exactly what
+``cv2.initUndistortRectifyMap`` evaluates, so nothing is fitted (an
+``inverse`` key is rejected; ``inverse.kind``, if given, must be ``brown``).
+Brown fields (``centre``, ``radial``, ``tangential``, ``gain``) in an
+``opencv`` forward object are rejected.  Loaded, ``Calibration.opencv`` is
+the :class:`~unbend.calib.opencv_model.OpenCVModel` (and ``forward`` is the
+same object, ``inverse`` is None); :meth:`Calibration.inverse_for` raises
+:class:`CalibrationError` for it, so Brown-only code fails with a clear
+message.  For Brown files ``opencv`` is None and nothing else changes.
 """
 from __future__ import annotations
 
@@ -56,6 +84,7 @@ from typing import Any
 from .._validate import finite_float, image_size as _image_size
 from ..errors import CalibrationError
 from .model import GAIN_PARAMS, BrownModel, Gain
+from .opencv_model import OpenCVModel, model_from_dict
 
 __all__ = ["FORMAT", "Calibration", "load_calibration", "save_calibration", "calibration_from_dict"]
 
@@ -64,6 +93,8 @@ MAX_FILE_BYTES = 16 * 1024 * 1024
 MAX_TERMS = 9
 #: Deepest nesting of objects/lists accepted anywhere in a document.
 MAX_DEPTH = 64
+#: Values of ``forward.kind`` (absent means ``brown``).
+MODEL_KINDS = ("brown", "opencv")
 
 
 @dataclass
@@ -74,6 +105,10 @@ class Calibration:
     and is valid on ``domain`` (``{"framing": ..., "scale": ...}``).  Use
     :meth:`inverse_for` to get an inverse for another framing: it refits
     (linear, fast) rather than extrapolating.
+
+    ``opencv`` is set (an :class:`~unbend.calib.opencv_model.OpenCVModel`)
+    for calibrations of kind ``opencv``; ``forward`` is then the same object
+    and ``inverse`` None (OpenCV's model is its own closed-form inverse).
     """
 
     image_size: tuple[int, int]
@@ -83,6 +118,7 @@ class Calibration:
     fit: dict = field(default_factory=dict)
     source: str | None = None
     extra: dict = field(default_factory=dict)
+    opencv: OpenCVModel | None = None
     _inverse_cache: dict = field(default_factory=dict, repr=False, compare=False)
     _lock: Any = field(default_factory=threading.Lock, repr=False, compare=False)
 
@@ -95,6 +131,11 @@ class Calibration:
         """
         from .inverse import fit_inverse
 
+        if self.opencv is not None:
+            raise CalibrationError(
+                f"{self.source or '<calibration>'}: forward.kind 'opencv': this calibration has no "
+                f"Brown inverse to fit; its undistorted -> distorted map is OpenCV's closed form "
+                f"(Calibration.opencv: distort(), maps())")
         if spec is None and self.inverse is not None and self.domain.get("framing") == framing:
             return self.inverse, dict(self.domain)
         if spec is None:
@@ -113,6 +154,10 @@ class Calibration:
         out: dict = _jsonable(dict(self.extra))
         out["format"] = FORMAT
         out["image_size"] = [int(self.image_size[0]), int(self.image_size[1])]
+        if self.opencv is not None:
+            out["forward"] = self.opencv.to_dict()
+            out["fit"] = _jsonable(self.fit)
+            return out
         out["forward"] = self.forward.to_dict()
         if self.inverse is not None:
             inv = self.inverse.to_dict()
@@ -259,6 +304,21 @@ def _model(ctx: _Ctx, d: Any, where: str) -> BrownModel:
     return BrownModel(tuple(centre), tuple(radial), tuple(tang), Gain(kind, params))
 
 
+def _kind(ctx: _Ctx, d: Any, where: str) -> str:
+    """``d["kind"]`` of a forward/inverse object (``brown`` when absent)."""
+    if not isinstance(d, dict) or "kind" not in d:
+        return "brown"
+    kind = d["kind"]
+    if not isinstance(kind, str) or kind not in MODEL_KINDS:
+        raise ctx.err(f"{where}.kind", "one of " + ", ".join(MODEL_KINDS), kind)
+    return kind
+
+
+def _opencv_model(ctx: _Ctx, d: dict, where: str) -> OpenCVModel:
+    return model_from_dict(d, where, ctx.err,
+                           lambda f: CalibrationError(f"{ctx.source}: {f}: missing"))
+
+
 def calibration_from_dict(d: Any, source: str | None = None) -> Calibration:
     """Validate a decoded calibration document and build a :class:`Calibration`."""
     ctx = _Ctx(source)
@@ -276,10 +336,24 @@ def calibration_from_dict(d: Any, source: str | None = None) -> Calibration:
                       d["image_size"]) from None
     if "forward" not in d:
         raise CalibrationError(f"{ctx.source}: forward: missing")
+    if _kind(ctx, d["forward"], "forward") == "opencv":
+        opencv = _opencv_model(ctx, d["forward"], "forward")
+        if d.get("inverse") is not None:
+            raise ctx.err("inverse", "no inverse with forward.kind 'opencv' (OpenCV's model is its "
+                          "own closed-form undistorted -> distorted map)", d["inverse"])
+        fit = d.get("fit", {})
+        if not isinstance(fit, dict):
+            raise ctx.err("fit", "an object", fit)
+        extra = {k: v for k, v in d.items() if k not in ("format", "image_size", "forward", "inverse", "fit")}
+        return Calibration(size, opencv, None, {"framing": "same", "scale": 1.0}, fit, source, extra,
+                           opencv=opencv)
     forward = _model(ctx, d["forward"], "forward")
     inverse = None
     domain = {"framing": "same", "scale": 1.0}
     if "inverse" in d and d["inverse"] is not None:
+        if _kind(ctx, d["inverse"], "inverse") != "brown":
+            raise ctx.err("inverse.kind", "'brown' (an OpenCV model goes in forward, with no "
+                          "inverse)", d["inverse"]["kind"])
         inverse = _model(ctx, d["inverse"], "inverse")
         inv = d["inverse"]
         if "domain" in inv:
@@ -362,6 +436,7 @@ def atomic_write_text(path, text: str) -> None:
         except OSError:
             pass
         raise
+
 
 _umask_lock = threading.Lock()
 

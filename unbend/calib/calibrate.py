@@ -324,10 +324,16 @@ def fit_forward(lines: LineSet, image_size, model: str | ModelSpec = "R3P2", gai
 
 
 def check_forward(model: BrownModel, image_size, free_centre: bool) -> None:
-    """Raise :class:`CalibrationFailed` for a centre off the frame or a fold."""
+    """Raise :class:`CalibrationFailed` for a centre off the frame or a fold.
+
+    "Off the frame" means outside the image area ``[-0.5, W - 0.5] x [-0.5, H - 0.5]`` (pixel
+    centres at integer coordinates).  The centre penalty of :class:`Parametrisation` is soft: a
+    fit that it stops at the border of ``[0, W - 1] x [0, H - 1]`` ends a fraction of a micropixel
+    beyond it, which must not count as off the frame.
+    """
     w, h = image_size
     cx, cy = model.centre
-    if free_centre and not (0 <= cx <= w - 1 and 0 <= cy <= h - 1):
+    if free_centre and not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
         raise CalibrationFailed(
             f"the fit moved the distortion centre off the frame to ({cx:.1f}, {cy:.1f}); "
             f"not written (try a model without DC, or more lines near the edges)")

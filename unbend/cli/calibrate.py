@@ -80,9 +80,13 @@ def run(args) -> int:
     if not args.images and not args.points:
         raise CalibrationError("give chessboard images or --points LINES.json")
     inputs = [p for p, _ in expand_inputs(args.images)] if args.images else []
+    if args.images and not inputs:
+        raise CalibrationError(f"{', '.join(args.images)}: no image files found")
     for p in inputs + [Path(x) for x in args.points]:
         if out_path.exists() and os.path.samefile(p, out_path):
             raise CalibrationError(f"{out_path}: refusing to overwrite an input")
+    if out_path.is_dir():
+        raise CalibrationError(f"{out_path}: is a directory; expected the calibration file to write")
     if not out_path.parent.exists() and str(out_path.parent):
         raise CalibrationError(f"{out_path}: directory {out_path.parent} does not exist")
 
@@ -136,10 +140,15 @@ def run(args) -> int:
                 raise CalibrationError("--points needs --image-size WxH (the frame the points come from)")
             try:
                 w, h = (int(v) for v in args.image_size.lower().split("x"))
+                if w < 2 or h < 2:
+                    raise ValueError
                 size = (w, h)
             except ValueError:
                 raise CalibrationError(f"--image-size: expected WxH like 1280x720, got {args.image_size!r}")
     if not lines_train:
+        if lines_hold:
+            raise CalibrationError(f"no lines left for the fit: --holdout {args.holdout} holds out "
+                                   f"all of them")
         raise CalibrationError("no usable lines: the pattern was found in no image")
     crit = Criteria(max_iter=args.max_iter) if args.max_iter else None
     train = C.LineSet(lines_train)

@@ -1,0 +1,100 @@
+"""Real chessboards (shared/data): unbend's default calibration against cv2.calibrateCamera.
+
+Method (unbend/calib/opencv_compare.py): 9x6 corners by findChessboardCornersSB (EXHAUSTIVE |
+ACCURACY, not refined) in natural file order; the even-indexed detections (0-based) train, the
+odd-indexed are held out.  unbend: model R3P2, least-squares, measure rms (the CLI defaults).
+OpenCV: calibrateCamera, 5-coefficient and CALIB_RATIONAL_MODEL, on the same detections; held-out
+corners corrected by cv2.undistortPoints with P = K and (COUNT | EPS, 100, 1e-12).  Both measured
+by the length-normalised straightness (RMS, source px) of the held-out rows and columns.
+
+Measured when written (OpenCV 5.1.0):
+
+=============  =====  =========  ==============  ===============  ==============
+set            raw    unbend     OpenCV 5-coef   OpenCV rational  OpenCV fisheye
+=============  =====  =========  ==============  ===============  ==============
+opencv left    0.660  0.1044     0.1113          0.1122           0.1135
+lane camera    0.999  0.4247     0.4306          0.4378           0.4203
+=============  =====  =========  ==============  ===============  ==============
+
+(the fisheye model is in bench/compare_opencv.py only: on the lane camera it beats unbend's
+default R3P2 by 1 %.)
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from unbend.calib import calibrate as C
+from unbend.calib import opencv_compare as O
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+pytestmark = pytest.mark.skipif(
+    not all((DATA / s["folder"]).is_dir() for s in O.REAL_SETS.values()),
+    reason=f"real calibration images not found in {DATA} (see shared/data/README.md)")
+
+#: Measured held-out straightness (px), unbend default and the best of OpenCV 5-coef/rational.
+MEASURED = {"opencv_left": (0.1044, 0.1113), "lane_camera": (0.4247, 0.4306)}
+
+
+@pytest.fixture(scope="module")
+def detections():
+    """Both sets detected once per session (about 2 s + 5 s)."""
+    return {name: O.detect_set(DATA, name) for name in O.REAL_SETS}
+
+
+def test_detections_in_natural_order(detections):
+    left = detections["opencv_left"]
+    assert left.image_size == (640, 480) and len(left.paths) == 13
+    assert left.paths[:3] == ["left01.jpg", "left02.jpg", "left03.jpg"]
+    lane = detections["lane_camera"]
+    assert lane.image_size == (1280, 720)
+    assert sorted(lane.skipped) == ["calibration15.jpg", "calibration7.jpg"]  # 1281 x 721
+    idx = [int(p[len("calibration"):-len(".jpg")]) for p in lane.paths]
+    assert idx == sorted(idx) and len(idx) >= 14                             # 16 measured
+    train, hold = lane.split()
+    assert len(train) == (len(idx) + 1) // 2 and len(hold) == len(idx) // 2
+
+
+def test_opencv_undistort_points_converged(detections):
+    """The tight criterion makes undistortPoints an exact inverse: projecting its output back
+    through the OpenCV model returns the detected corners (1e-6 px), so OpenCV is measured at its
+    best and not with its default 5 fixed iterations."""
+    for name, det in detections.items():
+        train, hold = det.split()
+        for kind in ("opencv-5coef", "opencv-rational"):
+            fit = O.opencv_fit(train, det.image_size, kind)
+            for c in hold:
+                u = fit.undistort(c)
+                K = fit.K
+                xn = np.stack([(u[:, 0] - K[0, 2]) / K[0, 0], (u[:, 1] - K[1, 2]) / K[1, 1],
+                               np.ones(len(u))], -1)
+                back, _ = cv2.projectPoints(xn, np.zeros(3), np.zeros(3), K, fit.dist)
+                assert np.abs(back.reshape(-1, 2) - c).max() < 1e-6, (name, kind)
+
+
+@pytest.mark.parametrize("name", list(O.REAL_SETS))
+def test_unbend_default_beats_opencv_on_held_out_corners(detections, name):
+    det = detections[name]
+    train, hold = det.split()
+    ltr, lho = O.lines_of(train), O.lines_of(hold)
+    row = O.unbend_row(ltr, lho, det.image_size)                # R3P2, least-squares, rms
+    assert row["ok"] and row["converged"]
+    ours = row["holdout"]["rms_px"]
+    if name == "opencv_left":  # the calibrator's own report agrees (skipped on the lane
+        # camera: its inverse report over 1280 x 720 pixels costs 10 s)
+        cal = C.calibrate_lines(ltr, det.image_size, holdout=lho)
+        assert cal.fit["straightness"]["holdout"]["after"]["rms_px"] == pytest.approx(ours, rel=1e-9)
+    opencv = {k: O.opencv_row(k, train, hold, det.image_size) for k in ("opencv-5coef", "opencv-rational")}
+    assert all(r["ok"] for r in opencv.values())
+    best = min(r["holdout"]["rms_px"] for r in opencv.values())
+    raw = O.measure(hold, hold)["rms_px"]
+    assert ours < best, (name, ours, {k: r["holdout"]["rms_px"] for k, r in opencv.items()})
+    assert ours < 0.45 * raw
+    # regression guard on the measured figures (detector or optimiser changes show up here)
+    m_ours, m_best = MEASURED[name]
+    assert ours == pytest.approx(m_ours, abs=0.005)
+    assert best == pytest.approx(m_best, abs=0.005)

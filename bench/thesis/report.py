@@ -489,6 +489,18 @@ def main(path):
                      f"max {g3(t['fit_max_px'])} px; `same` frame RMS {g3(t['same_rms_px'])}, max {g3(t['same_max_px'])} px. "
                      f"unbend's linear fit: `fit` frame RMS {g3(uf['fit_rms_px'])}, max {g3(uf['fit_max_px'])} px; "
                      f"`same` frame (fitted for it) RMS {g3(u['same_rms_px'])}, max {g3(u['same_max_px'])} px.\n")
+        L.append("Per design (R3P2 forward, R3P2 inverse; mean over the design's cameras):\n")
+        L.append("| design | inverse | pairs RMS | pairs max | frame(fit) RMS | frame(fit) max | frame(same) RMS | frame(same) max |")
+        L.append("|---|---|---|---|---|---|---|---|")
+        for d in ("A", "B"):
+            rr = [r for r in data["h2"] if r["model"] == "R3P2" and r["design"] == d]
+            if not rr:
+                continue
+            for k, lab in (("thesis_own", "thesis-style"), ("unbend_own", "unbend (fit framing)"),
+                           ("unbend_R3P2_same", "unbend (same framing)")):
+                L.append(f"| {d} ({len(rr)} cameras) | {lab} | " + " | ".join(
+                    g3(float(np.nanmean([r[k].get(q, np.nan) for r in rr]))) for q in reproduce.H2_STATS) + " |")
+        L.append("\nAll models (mean over cameras):\n")
         L.append(table_h2(s["h2"]) + "\n")
         L.append(f"Tables 5.1 / 5.2: thesis-style inverse fits that did not converge within "
                  f"{cfg.get('inverse_max_iter')} iterations (ours of {n_cam} cameras; thesis of 32 at 10000):\n")

@@ -129,28 +129,22 @@ def test_matches_reference(device, lens, dtype, channels, border, framing):
         assert np.count_nonzero(got == np.asarray(BORDER_VALUES[dtype], dtype)) > 0
 
 
-@pytest.mark.parametrize("vector_width, pair_loads", [(1, False), (4, False), (8, False), (8, True)])
+@pytest.mark.parametrize("vector_width", [1, 4, 8])
 @pytest.mark.parametrize("dtype, channels, border", [
     (np.uint8, 1, "constant"), (np.uint8, 3, "replicate"), (np.uint8, 4, "constant"),
     (np.uint16, 3, "constant"), (np.float32, 4, "replicate"), (np.float32, 1, "constant"),
 ])
-def test_portable_code_paths(device, monkeypatch, vector_width, pair_loads, dtype, channels, border):
-    """The paths other devices take (GPUs: one pixel per work item, no
-    unaligned pair loads) give the same results, on every device; and a
-    width that is not a multiple of the vector width (unaligned stores)."""
-    if pair_loads:
-        from unbend.host.context import select_device
-
-        if not engine_mod._unaligned_loads_ok(select_device(device)):
-            pytest.skip("pair loads are only used on x86 CPU devices")
+def test_portable_code_paths(device, monkeypatch, vector_width, dtype, channels, border):
+    """Every vector width (GPUs use 1 pixel per work item, CPUs 8) gives the
+    same results on every device, also at a width that is not a multiple of
+    the vector width (the unaligned store path)."""
     monkeypatch.setattr(engine_mod, "CPU_VECTOR_WIDTH", vector_width)
     monkeypatch.setattr(engine_mod, "GPU_VECTOR_WIDTH", vector_width)
-    monkeypatch.setattr(engine_mod, "_unaligned_loads_ok", lambda d: pair_loads)
     w, h = 157, 61                      # not a multiple of any vector width
     cal = calibration("strong", (w, h))
     u = Undistorter(cal, channels=channels, dtype=dtype, framing="fit", border=border,
                     border_value=BORDER_VALUES[dtype], refine=1, device=device)
-    assert u.vector_width == vector_width and u.pair_loads == pair_loads
+    assert u.vector_width == vector_width
     shape = (h, w) if channels == 1 else (h, w, channels)
     img = textured(shape, dtype, seed=11)
     assert_close_to_reference(u(img), reference_output(u, img), dtype)
@@ -185,7 +179,7 @@ def test_maps_within_reported_error(device, lens, refine):
     exact = invert(u.forward, px, py)
     assert exact.n_failed == 0
     e = np.hypot(mx - exact.x, my - exact.y)
-    assert e.max() <= me["max_px"] * (1 + 1e-9) + 1e-12
+    assert e.max() <= me["max_px"] * (1 + 1e-6) + 1e-9      # Newton residual 1e-10 px
     assert abs(np.sqrt(np.mean(e * e)) - me["rms_px"]) <= 1e-9 + 1e-6 * me["rms_px"]
     if refine == 2:
         assert me["max_px"] <= 0.01
@@ -300,7 +294,9 @@ def test_round_trip(device, lens, dtype):
 
 
 # ------------------------------------------------------------------ interface
-def test_layouts_and_out(device):
+@pytest.mark.parametrize("zero_copy", [False, True])
+def test_layouts_and_out(device, monkeypatch, zero_copy):
+    monkeypatch.setattr(engine_mod, "USE_ZERO_COPY", zero_copy)
     cal = calibration("mild")
     u1 = Undistorter(cal, device=device)
     img = textured((H, W), np.uint8, seed=5)
@@ -558,3 +554,22 @@ def test_without_pyopencl(monkeypatch):
     monkeypatch.setitem(sys.modules, "pyopencl", None)
     with pytest.raises(NoPlatformError, match="pip install"):
         ctxmod.select_device()
+
+
+@pytest.mark.parametrize("lens, framing", [("mild", "same"), ("strong", "fit"), ("gain-sine", "fill")])
+def test_maps_are_what_the_kernel_samples(device, lens, framing):
+    """Undistorting the ramps I = x and I = y returns the source positions
+    themselves (bilinear interpolation is exact on a linear function), so the
+    undistort kernel samples exactly where maps() says."""
+    cal = calibration(lens)
+    u = Undistorter(cal, channels=3, dtype=np.float32, framing=framing, border="replicate",
+                    device=device)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    ramps = np.stack([xx, yy, xx + yy], -1)
+    out = u(ramps)
+    mx, my = u.maps()
+    inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+    assert inside.mean() > 0.6
+    # float32 rounding of x0 + w (values up to 160): a few ulps
+    assert np.abs(out[..., 0] - mx)[inside].max() < 1e-4
+    assert np.abs(out[..., 1] - my)[inside].max() < 1e-4

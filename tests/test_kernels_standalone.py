@@ -55,7 +55,8 @@ def test_defaults_are_the_identity(cl_context):
     img = np.random.default_rng(1).integers(1, 255, (h, w), dtype=np.uint8)
     src_g = cl.Buffer(cl_context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=img)
     dst_g = cl.Buffer(cl_context, mf.WRITE_ONLY, img.nbytes)
-    prg.undistort_u8_c1(q, (w, h), None, src_g, dst_g, np.int32(w), np.int32(h))
+    prg.undistort_u8_c1(q, (w, h), None, src_g, dst_g, np.int32(w), np.int32(h),
+                        np.int32(0), np.float32(0.0))
     out = np.empty_like(img)
     cl.enqueue_copy(q, out, dst_g)
     assert np.array_equal(out, img)

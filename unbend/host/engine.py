@@ -32,10 +32,10 @@ import numpy as np
 
 from .._validate import fail, finite_float, one_of
 from ..calib.calfile import Calibration, load_calibration
-from ..calib.inverse import FRAMINGS, framing_scale, refine_newton
+from ..calib.inverse import FRAMINGS, framing_scale
 from ..calib.model import BrownModel
 from ..calib.reference import invert, output_positions
-from ..errors import CalibrationError, ImageError, OpenCLError
+from ..errors import CalibrationError, ImageError
 from . import codegen
 from .cache import get_program, kernel_source
 from .context import import_cl, resolve, shares_host_memory
@@ -59,11 +59,15 @@ CPU_VECTOR_WIDTH = 8
 GPU_VECTOR_WIDTH = 1
 #: work-group shape (work items along x, rows)
 LOCAL_SIZE = (16, 4)
+#: Map ALLOC_HOST_PTR buffers and copy with NumPy instead of clEnqueueCopy,
+#: on devices that share host memory.  Off: on PoCL (CPU) the mapped path
+#: measured slower (1080p grey in+out: 0.80 ms vs 0.43 ms wall, best of 5x20).
+USE_ZERO_COPY = False
 
 _SOURCE = "undistort.cl"
 _auto_lock = threading.Lock()
-_auto_cache: dict = {}       # (device, models, size, scale) -> (refine, mapping_error)
-_ref_cache: dict = {}        # (forward, size, scale, stride) -> (rx, ry, ok)
+_auto_cache: dict = {}       # (device, models, size, scale, stride, VW) -> (refine, mapping_error)
+_ref_cache: dict = {}        # (forward, inverse, size, scale, stride) -> (rx, ry, ok)
 
 
 def _model_key(m: BrownModel) -> str:
@@ -76,32 +80,28 @@ def _check_stride(size) -> int:
     return 1 if n <= FULL_CHECK_PIXELS else int(math.ceil(math.sqrt(n / FULL_CHECK_PIXELS)))
 
 
-def _reference(forward: BrownModel, size, scale: float, stride: int):
-    """Exact float64 (Newton) source positions on the strided output frame."""
-    key = (_model_key(forward), tuple(size), float(scale), stride)
+def _reference(forward: BrownModel, inverse: BrownModel, size, scale: float, stride: int):
+    """Exact float64 (Newton, ``reference.invert``) source positions on the
+    strided output frame.  Newton starts from the float64 closed-form
+    inverse (the thesis's "guess and refine"), which converges in about half
+    the iterations of the default start; ``invert`` only reports a point as
+    converged where the residual is below 1e-10 px and the map does not fold."""
+    key = (_model_key(forward), _model_key(inverse), tuple(size), float(scale), stride)
     with _auto_lock:
         hit = _ref_cache.get(key)
     if hit is not None:
         return hit
     px, py = output_positions(size, forward.centre, scale)
     px, py = px[::stride, ::stride], py[::stride, ::stride]
-    res = invert(forward, px, py)
+    x0, y0 = inverse.apply(px, py)
+    ok0 = np.isfinite(x0) & np.isfinite(y0)
+    res = invert(forward, px, py, x0=np.where(ok0, x0, px), y0=np.where(ok0, y0, py))
     hit = (res.x, res.y, res.converged)
     with _auto_lock:
         if len(_ref_cache) > 8:
             _ref_cache.clear()
         _ref_cache[key] = hit
     return hit
-
-
-def _unaligned_loads_ok(device) -> bool:
-    """x86 CPU devices (little endian, unaligned loads allowed): the kernel may
-    read a pair of adjacent pixels with one load (``PAIR_LOADS``)."""
-    cl = import_cl()
-    if not device.type & cl.device_type.CPU or not device.endian_little:
-        return False
-    desc = " ".join(str(getattr(device, a, "")) for a in ("version", "name", "vendor")).lower()
-    return any(k in desc for k in ("x86", "intel", "amd", "epyc", "ryzen", "xeon", "core(tm)"))
 
 
 class Undistorter:
@@ -207,21 +207,21 @@ class Undistorter:
         self._mapping_error = None
         self._buffers = None
         self.last_event = None
-        self.zero_copy = shares_host_memory(self.device)
+        self.zero_copy = USE_ZERO_COPY and shares_host_memory(self.device)
         vw = CPU_VECTOR_WIDTH if self.device.type & cl.device_type.CPU else GPU_VECTOR_WIDTH
         while vw > w:
             vw //= 2
         self.vector_width = vw if vw in (1, 4, 8) else 1
-        self.pair_loads = _unaligned_loads_ok(self.device)
         self._base_defines = self._geometry_defines()
         if refine == "auto":
             self.refine, self._mapping_error = self._auto_refine()
         else:
             self.refine = int(refine)
         self._program = self._build(self.refine)
+        self._maps_program = self._build(self.refine, image=False)
         kname = "undistort_%s_c%d" % ({0: "u8", 1: "u16", 2: "f32"}[DTYPES[dt]], self.channels)
         self._knl = cl.Kernel(self._program, kname)
-        self._maps_knl = cl.Kernel(self._program, "maps")
+        self._maps_knl = cl.Kernel(self._maps_program, "maps")
 
     # ------------------------------------------------------------ compile
     def _geometry_defines(self) -> dict:
@@ -237,20 +237,28 @@ class Undistorter:
             "HAS_SCALE": int(s != 1.0), "SM1": 1.0 / s - 1.0,
             "DCX": (cx - icx) / L, "DCY": (cy - icy) / L,
             "DTYPE": DTYPES[self.dtype], "CHANNELS": self.channels,
-            "BORDER": BORDERS[self.border], "BORDER_VALUE": self.border_value,
-            "VW": self.vector_width, "PAIR_LOADS": int(self.pair_loads),
+            "VW": self.vector_width,
         }
         d.update(codegen.model_defines("INV", self.inverse.normalised(L)))
         d.update(codegen.model_defines("FWD", self.forward.normalised(L)))
         return d
 
-    def _build(self, refine: int):
+    _IMAGE_MACROS = ("DTYPE", "CHANNELS")
+
+    def _build(self, refine: int, image: bool = True):
+        """The program for ``refine`` steps.  ``image=False``: the program the
+        ``maps`` kernel is taken from, built without the pixel-format macros so
+        engines that differ only in dtype or channels share it (and
+        its compiled kernel)."""
         defines = dict(self._base_defines, REFINE=int(refine))
+        if not image:
+            for k in self._IMAGE_MACROS:
+                defines.pop(k)
         return get_program(self.context, kernel_source(_SOURCE), codegen.build_options(defines))
 
     def _auto_key(self):
         return (self.device.int_ptr, _model_key(self.forward), _model_key(self.inverse),
-                self.size, self.scale, _check_stride(self.size))
+                self.size, self.scale, _check_stride(self.size), self.vector_width)
 
     def _auto_refine(self):
         key = self._auto_key()
@@ -260,7 +268,7 @@ class Undistorter:
             return hit[0], dict(hit[1])
         best = None
         for r in range(MAX_REFINE + 1):
-            err = self._measure(self._build(r), r)
+            err = self._measure(self._build(r, image=False), r)
             best = (r, err)
             if err["max_px"] <= REFINE_TOLERANCE_PX:
                 break
@@ -275,7 +283,7 @@ class Undistorter:
     def _measure(self, program, refine: int) -> dict:
         """Kernel source positions of ``program`` vs the exact float64 inverse."""
         stride = _check_stride(self.size)
-        rx, ry, ok = _reference(self.forward, self.size, self.scale, stride)
+        rx, ry, ok = _reference(self.forward, self.inverse, self.size, self.scale, stride)
         mx, my = self._run_maps(self._cl.Kernel(program, "maps"))
         mx = mx[::stride, ::stride].astype(np.float64)
         my = my[::stride, ::stride].astype(np.float64)
@@ -290,7 +298,7 @@ class Undistorter:
     def mapping_error(self) -> dict:
         """Worst-case / RMS error of the kernel's source positions (see the class doc)."""
         if self._mapping_error is None:
-            err = self._measure(self._program, self.refine)
+            err = self._measure(self._maps_program, self.refine)
             with self._lock:
                 self._mapping_error = err
         return dict(self._mapping_error)
@@ -366,7 +374,8 @@ class Undistorter:
             flags_out |= mf.ALLOC_HOST_PTR
         src_g = cl.Buffer(self.context, flags_in, nbytes)
         dst_g = cl.Buffer(self.context, flags_out, nbytes)
-        self._knl.set_args(src_g, dst_g, np.int32(w), np.int32(h))
+        self._knl.set_args(src_g, dst_g, np.int32(w), np.int32(h),
+                           np.int32(BORDERS[self.border]), np.float32(self.border_value))
         self._buffers = (src_g, dst_g)
         self._buffer_bytes = 2 * nbytes
 

@@ -18,11 +18,18 @@
  * Working with the offset b keeps float32 well conditioned on big frames.
  *
  * Each work item computes VW consecutive output pixels of one row as one
- * OpenCL vector (VW = 1 on GPUs, 8 on CPUs).  Explicit vectors
- * because PoCL's work-group vectoriser gives up on this kernel (LLVM's SLP
- * pass pairs the x and y arithmetic first).  The per-row terms (y) are
+ * OpenCL vector (VW = 1 on GPUs, 8 on CPUs).  Explicit vectors because
+ * PoCL's work-group vectoriser gives up on this kernel (LLVM's SLP pass
+ * pairs the x and y arithmetic into 2-wide vectors first, and the loop
+ * vectoriser then refuses the work-item loop).  The per-row terms (y) are
  * scalars.  The coordinate function (source_offset) is the same for both
- * kernels.
+ * kernels.  Other PoCL facts this code follows (measured, PoCL 3.0):
+ * private arrays live in per-work-item memory and vloadn/vstoren are
+ * out-of-line calls, so lanes are moved with .sN components; helpers must
+ * be always_inline; work items past the edge clamp instead of branching.
+ * When all VW pixels' 2x2 neighbourhoods are inside the image (the common
+ * case) a specialised copy of the sampler skips clamps and borders; RGBA
+ * then works on whole pixels (float8 = two RGBA pixels).
  *
  * Every macro has a default here, so the file compiles on its own; the host
  * (unbend/host/codegen.py) sets them with -D options.  Hot code avoids the
@@ -36,16 +43,6 @@
 #endif
 #ifndef CHANNELS
 #define CHANNELS 1           /* 1, 3 or 4, interleaved */
-#endif
-#ifndef BORDER
-#define BORDER 0             /* 0: constant, 1: replicate */
-#endif
-#ifndef PAIR_LOADS
-#define PAIR_LOADS 0         /* 1: read each horizontal pixel pair with one unaligned load
-                                (x86 CPUs only: little endian, unaligned access allowed) */
-#endif
-#ifndef BORDER_VALUE
-#define BORDER_VALUE 0.0f
 #endif
 #ifndef REFINE
 #define REFINE 0             /* Newton steps on the forward model: 0, 1, 2 */
@@ -481,20 +478,24 @@ typedef XCAT2(PIXNAME, 4) pix4;
 #define KNAME(dt, ch) XCAT4(undistort_, dt, _c, ch)
 
 /* One channel: select the taps from the pairs, border, Eq 2-2, convert. */
-#if BORDER == 0
+/* border mode (a kernel argument, uniform): 0 constant, 1 replicate */
 #define BORDER_TAPS                                                  \
-        t00 = m00 ? t00 : BORDER_VALUE;                              \
-        t10 = m10 ? t10 : BORDER_VALUE;                              \
-        t01 = m01 ? t01 : BORDER_VALUE;                              \
-        t11 = m11 ? t11 : BORDER_VALUE;
-#else
-#define BORDER_TAPS
-#endif
+        if (border == 0) {                                           \
+            t00 = m00 ? t00 : border_value;                          \
+            t10 = m10 ? t10 : border_value;                          \
+            t01 = m01 ? t01 : border_value;                          \
+            t11 = m11 ? t11 : border_value;                          \
+        }
 #if DTYPE == 2
 #define CONVERT_OUT(val) (val)
 #else
 /* round half up (floor(x + 0.5) for x >= -0.5), saturate */
 #define CONVERT_OUT(val) TO_PIX(SAT_ROUND(val))
+INLINE float8 SAT_ROUND8(const float8 val)
+{
+    const float8 r = val + 0.5f;
+    return r < 0.0f ? 0.0f : (r > MAXV ? MAXV : r);
+}
 INLINE vf SAT_ROUND(const vf val)
 {
     const vf r = val + 0.5f;
@@ -526,8 +527,8 @@ INLINE vf SAT_ROUND(const vf val)
  * second pixel when x0 >= W - 1, tap x0 + 1 its first when x0 < 0, which is
  * exactly the clamp of each tap. */
 INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *restrict dst,
-                         const int W, const int H, const vi u, const int v, const int ub,
-                         vf bx, vf by, const int interior)
+                         const int W, const int H, const int border, const float border_value,
+                         const vi u, const int v, const int ub, vf bx, vf by, const int interior)
 {
     /* interior (a constant at each call): every lane's 2x2 neighbourhood is
      * inside the image, so no clamping, no border and no tap selection */
@@ -550,53 +551,62 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
     const vi cy1 = interior ? y1 : (y1 < 0 ? 0 : (y1 > H - 1 ? H - 1 : y1));
     const vi first_is_b = x0 > W - 2;                /* tap x0 is the pair's 2nd pixel */
     const vi second_is_a = x0 < 0;                   /* tap x0+1 is the pair's 1st pixel */
-#if BORDER == 0
     const vi in_x0 = (x0 >= 0) & (x0 < W), in_x1 = (x0 >= -1) & (x0 < W - 1);
     const vi in_y0 = (y0 >= 0) & (y0 < H), in_y1 = (y0 >= -1) & (y0 < H - 1);
     const vi m00 = in_x0 & in_y0, m10 = in_x1 & in_y0, m01 = in_x0 & in_y1, m11 = in_x1 & in_y1;
-#endif
     const vi I0 = (cy0 * W + cx) * CHANNELS;
     const vi I1 = interior ? I0 + W * CHANNELS : (cy1 * W + cx) * CHANNELS;
     const int first = v * W + ub;
     __global pix_t *q = dst + first * CHANNELS;
 
-#if PAIR_LOADS && CHANNELS == 1 && DTYPE == 0
-    /* one 16-bit load per pair (x86: unaligned loads are fine, little endian) */
-    vi P0, P1;
-#define GATHER(i) LANE(P0, i) = *(__global const ushort *)(src + LANE(I0, i)); \
-                  LANE(P1, i) = *(__global const ushort *)(src + LANE(I1, i));
-    FOR_LANES(GATHER)
-#undef GATHER
-    CHANNEL(R, TO_F(P0 & 0xFF), TO_F(P0 >> 8), TO_F(P1 & 0xFF), TO_F(P1 >> 8))
-#elif PAIR_LOADS && CHANNELS == 4 && DTYPE == 0
-    /* one 64-bit load per pair of RGBA pixels */
-    vi XA, XB, YA, YB;
-#define GATHER(i) { const uint2 x_ = *(__global const uint2 *)(src + LANE(I0, i));       \
-                    const uint2 y_ = *(__global const uint2 *)(src + LANE(I1, i));       \
-                    LANE(XA, i) = as_int(x_.x); LANE(XB, i) = as_int(x_.y);              \
-                    LANE(YA, i) = as_int(y_.x); LANE(YB, i) = as_int(y_.y); }
-    FOR_LANES(GATHER)
-#undef GATHER
-#define BYTE(x, c) TO_F(((x) >> (8 * (c))) & 0xFF)
-    CHANNEL(R, BYTE(XA, 0), BYTE(XB, 0), BYTE(YA, 0), BYTE(YB, 0))
-    CHANNEL(G, BYTE(XA, 1), BYTE(XB, 1), BYTE(YA, 1), BYTE(YB, 1))
-    CHANNEL(B, BYTE(XA, 2), BYTE(XB, 2), BYTE(YA, 2), BYTE(YB, 2))
-    CHANNEL(A, BYTE(XA, 3), BYTE(XB, 3), BYTE(YA, 3), BYTE(YB, 3))
-#elif PAIR_LOADS && CHANNELS == 3 && DTYPE == 0
-    /* a pair of RGB pixels (6 bytes) as one 32-bit and one 16-bit load */
-    vi XL, XH, YL, YH;
-#define GATHER(i) LANE(XL, i) = as_int(*(__global const uint *)(src + LANE(I0, i)));      \
-                  LANE(XH, i) = *(__global const ushort *)(src + LANE(I0, i) + 4);       \
-                  LANE(YL, i) = as_int(*(__global const uint *)(src + LANE(I1, i)));      \
-                  LANE(YH, i) = *(__global const ushort *)(src + LANE(I1, i) + 4);
-    FOR_LANES(GATHER)
-#undef GATHER
-#define BYTE(x, c) TO_F(((x) >> (8 * (c))) & 0xFF)
-    CHANNEL(R, BYTE(XL, 0), BYTE(XL, 3), BYTE(YL, 0), BYTE(YL, 3))
-    CHANNEL(G, BYTE(XL, 1), BYTE(XH, 0), BYTE(YL, 1), BYTE(YH, 0))
-    CHANNEL(B, BYTE(XL, 2), BYTE(XH, 1), BYTE(YL, 2), BYTE(YH, 1))
+#if CHANNELS == 4 && VW > 1
+    if (interior) {
+        /* RGBA in pixel-vector form: the two pixels of a lane pair are one
+         * float8 (RGBA RGBA), so the channels need no transposing; each tap
+         * is one aligned 4-element load. */
+#define PIXPAIR(p) convert_float8((XCAT2(PIXNAME, 8))(*(__global const pix4 *)(p), \
+                                                       *(__global const pix4 *)((p) + 4)))
+#define LANE_PAIR(j, i0, i1)                                                            \
+        float8 o##j;                                                                    \
+        {                                                                               \
+            const float8 f0a = PIXPAIR(src + LANE(I0, i0)), f0b = PIXPAIR(src + LANE(I0, i1)); \
+            const float8 f1a = PIXPAIR(src + LANE(I1, i0)), f1b = PIXPAIR(src + LANE(I1, i1)); \
+            const float8 a0 = (float8)(f0a.lo, f0b.lo), b0 = (float8)(f0a.hi, f0b.hi); \
+            const float8 a1 = (float8)(f1a.lo, f1b.lo), b1 = (float8)(f1a.hi, f1b.hi); \
+            const float8 wx8 = (float8)((float4)(LANE(wx, i0)), (float4)(LANE(wx, i1)));  \
+            const float8 wy8 = (float8)((float4)(LANE(wy, i0)), (float4)(LANE(wy, i1)));  \
+            const float8 top = a0 + wx8 * (b0 - a0), bot = a1 + wx8 * (b1 - a1);       \
+            o##j = top + wy8 * (bot - top);                                             \
+        }
+        LANE_PAIR(0, 0, 1)
+        LANE_PAIR(1, 2, 3)
+#if VW == 8
+        LANE_PAIR(2, 4, 5)
+        LANE_PAIR(3, 6, 7)
+#endif
+#if DTYPE == 2
+#define OUT8(x) (x)
+#elif DTYPE == 0
+#define OUT8(x) convert_uchar8(SAT_ROUND8(x))
 #else
-    /* portable: one load per tap value */
+#define OUT8(x) convert_ushort8(SAT_ROUND8(x))
+#endif
+#define PUT(j, i0, i1) { const XCAT2(PIXNAME, 8) r_ = OUT8(o##j);                        \
+                         *(__global pix4 *)(q + 4 * i0) = r_.lo;                         \
+                         *(__global pix4 *)(q + 4 * i1) = r_.hi; }
+        PUT(0, 0, 1) PUT(1, 2, 3)
+#if VW == 8
+        PUT(2, 4, 5) PUT(3, 6, 7)
+#endif
+#undef PUT
+#undef OUT8
+#undef LANE_PAIR
+#undef PIXPAIR
+        return;
+    }
+#endif
+
+    /* one load per tap value (gathers) */
     vf A0_0, B0_0, A1_0, B1_0, A0_1, B0_1, A1_1, B1_1;
     vf A0_2, B0_2, A1_2, B1_2, A0_3, B0_3, A1_3, B1_3;
 #define LOAD_CH(i, c) LANE(A0_##c, i) = (float)p0_[c]; LANE(B0_##c, i) = (float)p0_[CHANNELS + c]; \
@@ -620,7 +630,6 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #endif
 #if CHANNELS > 3
     CHANNEL(A, A0_3, B0_3, A1_3, B1_3)
-#endif
 #endif
 
     /* the stores */
@@ -674,10 +683,12 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
     const int ub = ub0 > W - VW ? W - VW : ub0;                 \
     const vi u = ub + LANES
 
-/* Undistort one image: dst (H x W x CHANNELS) from src (same size, W >= max(2, VW)). */
+/* Undistort one image: dst (H x W x CHANNELS) from src (same size, W >= max(2, VW)).
+ * border: 0 constant (taps outside take border_value), 1 replicate. */
 __kernel void KNAME(DTNAME, CHANNELS)(__global const pix_t *restrict src,
                                       __global pix_t *restrict dst,
-                                      const int W, const int H)
+                                      const int W, const int H,
+                                      const int border, const float border_value)
 {
     ROW_AND_COLUMNS;
     vf bx, by;
@@ -686,9 +697,9 @@ __kernel void KNAME(DTNAME, CHANNELS)(__global const pix_t *restrict src,
     const vi in = (bx >= TO_F(-u)) & (bx < TO_F(W - 1 - u)) &
                   (by >= (float)(-v)) & (by < (float)(H - 1 - v));
     if (ALL_LANES(in))
-        sample_store(src, dst, W, H, u, v, ub, bx, by, 1);
+        sample_store(src, dst, W, H, border, border_value, u, v, ub, bx, by, 1);
     else
-        sample_store(src, dst, W, H, u, v, ub, bx, by, 0);
+        sample_store(src, dst, W, H, border, border_value, u, v, ub, bx, by, 0);
 }
 
 /* The source positions the undistort kernel samples, as float32 maps (W >= VW). */

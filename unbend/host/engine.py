@@ -146,7 +146,12 @@ class Undistorter:
         profiling on a queue created with profiling enabled).
 
     One instance may be shared by threads: launches and copies are serialised
-    by a lock.  Device buffers are allocated on the first call and reused.
+    by a lock.  Device buffers are allocated on the first call and reused;
+    input and output move with plain ``clEnqueueCopy`` (mapping host-memory
+    buffers measured slower on PoCL, see ``USE_ZERO_COPY``).  Engines that
+    differ only in dtype, channels or border share the compiled ``maps``
+    kernel, and the ``refine="auto"`` decision is cached per device, model
+    pair, frame size and scale.
     """
 
     def __init__(self, calibration, channels: int = 1, dtype=np.uint8, framing: str = "same",
@@ -444,6 +449,7 @@ class Undistorter:
             "refine": self.refine,
             "mapping_error": self.mapping_error,
             "zero_copy": self.zero_copy,
+            "vector_width": self.vector_width,
             "memory_bytes": int(getattr(self, "_buffer_bytes", 0)),
         }
 

@@ -138,6 +138,7 @@ def markdown(doc: dict) -> str:
                 out.append(f"| {r['model']} | failed: {r.get('error', '')} | | | |")
         out.append("")
         ub = [r for r in rows if r["method"] == "unbend"]
+        opts = [o for o in OPTIMIZERS if any(r["optimizer"] == o for r in ub)]
 
         def cell(r):
             if r is None:
@@ -155,11 +156,11 @@ def markdown(doc: dict) -> str:
                 if not sel:
                     continue
                 out.append(f"Held-out px, gain none, measure {meas}, scaling {scaling}:\n")
-                out.append("| model | " + " | ".join(OPTIMIZERS) + " |")
-                out.append("|---" * (len(OPTIMIZERS) + 1) + "|")
+                out.append("| model | " + " | ".join(opts) + " |")
+                out.append("|---" * (len(opts) + 1) + "|")
                 for model in MODELS:
                     cells = []
-                    for o in OPTIMIZERS:
+                    for o in opts:
                         r = next((x for x in sel if x["model"] == model and x["optimizer"] == o), None)
                         cells.append(cell(r))
                     if any(cells):
@@ -174,11 +175,11 @@ def markdown(doc: dict) -> str:
                         continue
                     out.append(f"Held-out px, model {DEFAULT_MODEL} with angular gains, measure {meas}, "
                                f"scaling {scaling}:\n")
-                    out.append("| gain | " + " | ".join(OPTIMIZERS) + " |")
-                    out.append("|---" * (len(OPTIMIZERS) + 1) + "|")
+                    out.append("| gain | " + " | ".join(opts) + " |")
+                    out.append("|---" * (len(opts) + 1) + "|")
                     for g in GAINS:
                         cells = [cell(next((x for x in sel if x["gain"] == g and x["optimizer"] == o), None))
-                                 for o in OPTIMIZERS]
+                                 for o in opts]
                         if any(cells):
                             out.append(f"| {g} | " + " | ".join(cells) + " |")
                     out.append("")
@@ -234,7 +235,14 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true", help="skip the rows already in the log")
     p.add_argument("--json", metavar="OUT", help="write all rows as JSON")
     p.add_argument("--md", metavar="OUT", help="write the markdown tables to a file too")
+    p.add_argument("--from-json", metavar="IN", help="only rewrite the markdown of an earlier --json run")
     args = p.parse_args(argv)
+    if args.from_json:
+        md = markdown(json.loads(Path(args.from_json).read_text()))
+        print(md)
+        if args.md:
+            Path(args.md).write_text(md)
+        return 0
 
     from unbend.calib import opencv_compare as O
     from unbend.calib.optim import Criteria

@@ -33,13 +33,16 @@ def test_compiles_standalone(cl_context, name):
         assert names == {"undistort_u8_c1", "maps"}
 
 
-def test_defaults_are_the_identity(cl_context):
-    """undistort.cl with no options: an identity model, so maps() are the pixel grid
-    and the image comes back unchanged."""
+@pytest.mark.parametrize("options", [[], ["-DINVERSE_KIND=1", "-DRATIONAL=1", "-DPRISM=1", "-DTILT=1"]],
+                         ids=["brown", "opencv-all-steps"])
+def test_defaults_are_the_identity(cl_context, options):
+    """undistort.cl with no options (or the OpenCV path with every optional
+    step on, coefficients at their defaults): an identity model, so maps() are
+    the pixel grid and the image comes back unchanged."""
     import pyopencl as cl
 
     src = cache.kernel_source("undistort.cl")
-    prg = cache.get_program(cl_context, src, [])
+    prg = cache.get_program(cl_context, src, options)
     q = cl.CommandQueue(cl_context)
     w, h = 37, 23
     mf = cl.mem_flags

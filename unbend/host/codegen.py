@@ -19,7 +19,8 @@ import numpy as np
 
 from ..errors import CalibrationError
 
-__all__ = ["float_literal", "int_literal", "define", "build_options", "model_defines", "GAIN_CODES"]
+__all__ = ["float_literal", "int_literal", "define", "build_options", "model_defines",
+           "opencv_defines", "GAIN_CODES"]
 
 #: ``Gain.kind`` -> the value of the ``*_GAIN`` macro in undistort.cl
 GAIN_CODES = {"none": 0, "conic": 1, "zero-order": 2, "first-order": 3, "sine": 4}
@@ -110,4 +111,35 @@ def model_defines(prefix: str, model) -> dict:
         for name in ("a", "b", "c"):
             if name in p:
                 d[f"{prefix}_G{name.upper()}"] = _as_float(p[name], f"gain.{name}")
+    return d
+
+
+def opencv_defines(model) -> dict:
+    """The macros of ``undistort.cl``'s OpenCV path (``INVERSE_KIND`` 1) for an
+    :class:`~unbend.calib.opencv_model.OpenCVModel`: the float64 constants of
+    :meth:`~unbend.calib.opencv_model.OpenCVModel.kernel_constants` (``OCV_IFX,
+    OCV_IFY, OCV_OX, OCV_OY``, ``OCV_K1..K6``, ``OCV_P1, OCV_P2``,
+    ``OCV_S1..S4``, ``OCV_T0..T8``, ``OCV_FX, OCV_FY, OCV_CX, OCV_CY``), rounded
+    to float32 when emitted, and the switches ``RATIONAL`` (some of k4..k6
+    non-zero), ``PRISM`` (some of s1..s4 non-zero) and ``TILT`` (taux or tauy
+    non-zero).  A switched-off step contributes exactly nothing, so leaving
+    it out changes no result."""
+    c = model.kernel_constants()
+    k = [_as_float(v, f"dist_coeffs[{i}]") for i, v in enumerate(c["k"])]
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = k[:12]
+    d: dict = {"INVERSE_KIND": 1}
+    for name in ("ifx", "ify", "ox", "oy", "fx", "fy", "cx", "cy"):
+        d["OCV_" + name.upper()] = _as_float(c[name], name)
+    for name, v in (("K1", k1), ("K2", k2), ("K3", k3), ("P1", p1), ("P2", p2)):
+        d["OCV_" + name] = v
+    d["RATIONAL"] = int(any(v != 0.0 for v in (k4, k5, k6)))
+    if d["RATIONAL"]:
+        d.update(OCV_K4=k4, OCV_K5=k5, OCV_K6=k6)
+    d["PRISM"] = int(any(v != 0.0 for v in (s1, s2, s3, s4)))
+    if d["PRISM"]:
+        d.update(OCV_S1=s1, OCV_S2=s2, OCV_S3=s3, OCV_S4=s4)
+    d["TILT"] = int(c["tilt"] is not None)
+    if d["TILT"]:
+        for i, t in enumerate(c["tilt"]):
+            d[f"OCV_T{i}"] = _as_float(t, f"tilt[{i}]")
     return d

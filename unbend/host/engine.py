@@ -20,6 +20,14 @@ position ``p = c + (q - c) / scale`` (``c`` the forward model's centre); its
 value is the bilinear sample (thesis Eq 2-2) of the input at the distorted
 position ``inverse(p)`` (thesis ch. 5), refined by 0-2 Newton steps on the
 forward model.
+
+OpenCV calibrations (``forward.kind`` ``opencv``, :class:`~unbend.calib.
+opencv_model.OpenCVModel`): the kernel evaluates OpenCV's own closed form for
+the source position of output pixel ``q`` (the map ``cv2.initUndistortRectifyMap``
+builds, ``R`` = identity), in float32 from float64 host constants -- no fitted
+inverse, no Newton steps (``refine`` is 0); the output's framing is that of
+``new_K`` (chosen at import with ``new_camera_matrix`` or ``alpha``), so
+``framing`` must be ``same``.  The sampler is the same.
 """
 from __future__ import annotations
 
@@ -70,7 +78,7 @@ _auto_cache: dict = {}       # (device, models, size, scale, stride, VW) -> (ref
 _ref_cache: dict = {}        # (forward, inverse, size, scale, stride) -> (rx, ry, ok)
 
 
-def _model_key(m: BrownModel) -> str:
+def _model_key(m) -> str:
     return repr(m.to_dict())
 
 
@@ -78,6 +86,23 @@ def _check_stride(size) -> int:
     w, h = size
     n = w * h
     return 1 if n <= FULL_CHECK_PIXELS else int(math.ceil(math.sqrt(n / FULL_CHECK_PIXELS)))
+
+
+def _reference_opencv(model, size, stride: int):
+    """float64 ``OpenCVModel.maps`` on the strided output frame (all valid)."""
+    key = ("opencv", _model_key(model), tuple(size), stride)
+    with _auto_lock:
+        hit = _ref_cache.get(key)
+    if hit is not None:
+        return hit
+    mx, my = model.maps(size)
+    mx, my = mx[::stride, ::stride], my[::stride, ::stride]
+    hit = (mx, my, np.isfinite(mx) & np.isfinite(my))
+    with _auto_lock:
+        if len(_ref_cache) > 8:
+            _ref_cache.clear()
+        _ref_cache[key] = hit
+    return hit
 
 
 def _reference(forward: BrownModel, inverse: BrownModel, size, scale: float, stride: int):
@@ -110,13 +135,15 @@ class Undistorter:
     Parameters
     ----------
     calibration : a :class:`~unbend.calib.calfile.Calibration` or the path of
-        a calibration file (``unbend-calibration/1``).
+        a calibration file (``unbend-calibration/1``), Brown or OpenCV kind
+        (module docstring).
     channels : 1, 3 or 4 (interleaved HxWxC; 1 accepts HxW and HxWx1).
     dtype : ``uint8``, ``uint16`` or ``float32``.  Integer outputs are
         rounded to nearest (``floor(v + 0.5)``) and saturated; float32 is plain.
     framing : ``same``, ``fit`` or ``fill`` (see :mod:`unbend.calib.inverse`).
         The inverse model is the one fitted for that framing (refitted when
-        the calibration's own inverse serves another one).
+        the calibration's own inverse serves another one).  OpenCV
+        calibrations: only ``same`` (``new_K`` does the framing).
     border : ``constant`` (taps outside the image take ``border_value``) or
         ``replicate`` (taps are clamped to the nearest edge pixel).
     border_value : a finite number, within the dtype's range for integer types.
@@ -129,19 +156,26 @@ class Undistorter:
         ``stride``-th row and column beyond; if even 2 steps miss it uses 2
         and logs a warning.  With an explicit count the same figure is
         measured lazily, on first access of :attr:`mapping_error`.
+        OpenCV calibrations: ``"auto"`` or 0 (the closed form is exact;
+        :attr:`mapping_error` is measured against the float64
+        ``OpenCVModel.maps``).
     device : ``None`` (``PYOPENCL_CTX`` or the default device), a string
         (``"0:0"``, ``"pocl"``, ``"nvidia"``) or a pyopencl Device, Context
         or CommandQueue (a queue is used as is, e.g. one with profiling).
 
     Attributes
     ----------
-    scale : the framing scale.
+    scale : the framing scale (1 for OpenCV calibrations).
+    opencv : the :class:`~unbend.calib.opencv_model.OpenCVModel` of an OpenCV
+        calibration (then ``forward`` is the same object and ``inverse`` None),
+        else None.
     refine : the Newton steps the kernel does.
     mapping_error : ``{"rms_px", "max_px", "pixels", "stride", "refine",
         "unconverged"}``: RMS and worst-case Euclidean distance (source pixels)
         between the kernel's source positions and the exact inverse, over
         ``pixels`` output pixels (``unconverged`` pixels where the exact
-        inverse does not exist are left out).
+        inverse does not exist are left out).  For OpenCV calibrations the
+        exact positions are the float64 ``OpenCVModel.maps``.
     last_event : the ``pyopencl.Event`` of the last kernel launch (for
         profiling on a queue created with profiling enabled).
 
@@ -188,15 +222,27 @@ class Undistorter:
         self.border_value = bv
         self.size = tuple(int(s) for s in calibration.image_size)   # (W, H)
         self.forward = calibration.forward
-        self.inverse, domain = calibration.inverse_for(framing)
-        scale = domain.get("scale") if isinstance(domain, dict) else None
-        if scale is None:
-            scale = framing_scale(self.forward, self.size, framing)
-        self.scale = float(scale)
-        for name, m in (("forward", self.forward), ("inverse", self.inverse)):
-            if len(m.radial) > MAX_TERMS or len(m.tangential) > MAX_TERMS:
-                raise CalibrationError(f"{name} model: at most {MAX_TERMS} radial and "
-                                       f"{MAX_TERMS} tangential terms are supported")
+        self.opencv = calibration.opencv
+        if self.opencv is not None:
+            if framing != "same":
+                fail("framing", "'same' for an OpenCV calibration (its new_camera_matrix does the "
+                     "framing: choose it with new_camera_matrix or alpha when importing, e.g. "
+                     "`unbend import-opencv --alpha A`)", framing)
+            if refine not in ("auto", 0) or isinstance(refine, bool):
+                fail("refine", "'auto' or 0 for an OpenCV calibration (the kernel evaluates "
+                     "OpenCV's closed form exactly: there is nothing to refine)", refine)
+            self.inverse = None
+            self.scale = 1.0
+        else:
+            self.inverse, domain = calibration.inverse_for(framing)
+            scale = domain.get("scale") if isinstance(domain, dict) else None
+            if scale is None:
+                scale = framing_scale(self.forward, self.size, framing)
+            self.scale = float(scale)
+            for name, m in (("forward", self.forward), ("inverse", self.inverse)):
+                if len(m.radial) > MAX_TERMS or len(m.tangential) > MAX_TERMS:
+                    raise CalibrationError(f"{name} model: at most {MAX_TERMS} radial and "
+                                           f"{MAX_TERMS} tangential terms are supported")
         w, h = self.size
         #: the normalising length L (half the frame diagonal), pixels
         self.length = 0.5 * math.hypot(w, h)
@@ -218,7 +264,9 @@ class Undistorter:
             vw //= 2
         self.vector_width = vw if vw in (1, 4, 8) else 1
         self._base_defines = self._geometry_defines()
-        if refine == "auto":
+        if self.opencv is not None:
+            self.refine = 0
+        elif refine == "auto":
             self.refine, self._mapping_error = self._auto_refine()
         else:
             self.refine = int(refine)
@@ -231,6 +279,10 @@ class Undistorter:
     # ------------------------------------------------------------ compile
     def _geometry_defines(self) -> dict:
         w, h = self.size
+        if self.opencv is not None:
+            d = {"DTYPE": DTYPES[self.dtype], "CHANNELS": self.channels, "VW": self.vector_width}
+            d.update(codegen.opencv_defines(self.opencv))
+            return d
         L = self.length
         s = self.scale
         cx, cy = self.forward.centre
@@ -288,7 +340,10 @@ class Undistorter:
     def _measure(self, program, refine: int) -> dict:
         """Kernel source positions of ``program`` vs the exact float64 inverse."""
         stride = _check_stride(self.size)
-        rx, ry, ok = _reference(self.forward, self.inverse, self.size, self.scale, stride)
+        if self.opencv is not None:
+            rx, ry, ok = _reference_opencv(self.opencv, self.size, stride)
+        else:
+            rx, ry, ok = _reference(self.forward, self.inverse, self.size, self.scale, stride)
         mx, my = self._run_maps(self._cl.Kernel(program, "maps"))
         mx = mx[::stride, ::stride].astype(np.float64)
         my = my[::stride, ::stride].astype(np.float64)
@@ -442,6 +497,7 @@ class Undistorter:
             "image_size": list(self.size),
             "channels": self.channels,
             "dtype": self.dtype.name,
+            "model": "opencv" if self.opencv is not None else "brown",
             "framing": self.framing,
             "scale": self.scale,
             "border": self.border,

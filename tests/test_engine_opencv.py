@@ -1,0 +1,262 @@
+"""The OpenCL engine on OpenCV calibrations (``forward.kind`` ``opencv``).
+
+The kernel evaluates OpenCV's own closed form (``cv2.initUndistortRectifyMap``,
+R = identity) in float32 from float64 constants; nothing is fitted or refined.
+
+Tolerances (measured with OpenCV 5.1 on this file's models, 640x480):
+
+* maps vs ``cv2.initUndistortRectifyMap(..., CV_32FC1)``: the brief's bound
+  1e-3 px; measured worst case 1.2e-4 px (float32 arithmetic on coordinates of
+  ~600 px: a couple of ulps);
+* uint8 images vs ``cv2.remap(..., INTER_LINEAR)`` on those float maps, and vs
+  ``reference.remap_bilinear`` on the float64 ``OpenCVModel.maps``: at most
+  1 LSB (a value on a rounding boundary may round the other way; OpenCV 5.1's
+  float-map remap interpolates in float, without the old 1/32-px tables);
+* uint16 / float32: 1 LSB / 1e-4 of the range, as tests/test_engine.py.
+
+Compile budget: each distinct model (coefficients + new_K) is one maps program,
+each (model, dtype, channels) one image program; the image tests reuse the
+models of the maps tests.
+"""
+from __future__ import annotations
+
+import functools
+
+import cv2
+import numpy as np
+import pytest
+
+from unbend.calib.calfile import load_calibration
+from unbend.calib.opencv_io import opencv_calibration
+from unbend.calib.opencv_model import OpenCVModel
+from unbend.calib.reference import remap_bilinear, to_dtype
+from unbend.cli.main import main
+from unbend.host import engine as engine_mod
+from unbend.host.engine import Undistorter
+
+SIZE = (640, 480)
+K = np.array([[612.3, 0.0, 318.7], [0.0, 608.9, 243.2], [0.0, 0.0, 1.0]])
+#: the models of tests/test_opencv_interop.py: each length OpenCV accepts
+#: (rational with strong k's, thin prism, a ~0.7 / 0.5 degree sensor tilt)
+DISTS = {
+    4: [-0.28, 0.09, 0.0011, -0.0007],
+    5: [-0.31, 0.12, 0.0009, -0.0012, -0.02],
+    8: [0.6, -0.3, 0.001, -0.002, 0.05, 0.9, -0.2, 0.08],
+    12: [0.6, -0.3, 0.001, -0.002, 0.05, 0.9, -0.2, 0.08, 0.002, -0.001, 0.0015, 0.0007],
+    14: [0.6, -0.3, 0.001, -0.002, 0.05, 0.9, -0.2, 0.08, 0.002, -0.001, 0.0015, 0.0007,
+         0.012, -0.008],
+}
+#: new_K = K, or cv2.getOptimalNewCameraMatrix(alpha, centre)
+VARIANTS = ["K", (0.0, False), (1.0, True)]
+#: the variant the image tests use for each model (every variant is covered)
+IMAGE_VARIANT = {4: "K", 5: (0.0, False), 8: (1.0, True), 12: "K", 14: (0.0, False)}
+MAP_TOL_PX = 1e-3
+
+
+def _vid(v) -> str:
+    return "newK=K" if v == "K" else f"alpha{v[0]}{'-centred' if v[1] else ''}"
+
+
+@functools.lru_cache(maxsize=None)
+def model(n: int, variant, size=SIZE) -> OpenCVModel:
+    D = np.array(DISTS[n])
+    if variant == "K":
+        return OpenCVModel(K, DISTS[n], K)
+    alpha, centre = variant
+    nk, _ = cv2.getOptimalNewCameraMatrix(K, D, size, alpha, size, centre)
+    return OpenCVModel(K, DISTS[n], nk)
+
+
+def calibration(n, variant, size=SIZE):
+    return opencv_calibration(model(n, variant, size), size)
+
+
+def cv2_maps(m: OpenCVModel, size):
+    return cv2.initUndistortRectifyMap(m.K, np.array(m.dist), None, m.new_K, size, cv2.CV_32FC1)
+
+
+def noise(shape, dtype=np.uint8, seed=0):
+    """Random texture: uniform noise plus a smooth pattern (never flat)."""
+    rng = np.random.default_rng(seed)
+    h, w = shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    smooth = 0.5 + 0.4 * np.sin(xx / 9.0 + 0.3) * np.cos(yy / 7.0 - 0.2)
+    if len(shape) == 3:
+        smooth = smooth[..., None] * np.linspace(1.0, 0.6, shape[2])
+    v = 0.5 * smooth + 0.5 * rng.uniform(0.0, 1.0, shape)
+    dt = np.dtype(dtype)
+    if dt.kind == "u":
+        return np.floor(v * np.iinfo(dt).max).astype(dt)
+    return v.astype(dt)
+
+
+def max_lsb(a, b) -> int:
+    return int(np.abs(a.astype(np.int64) - b.astype(np.int64)).max())
+
+
+# ------------------------------------------------------------------ maps
+@pytest.mark.parametrize("variant", VARIANTS, ids=_vid)
+@pytest.mark.parametrize("n", sorted(DISTS))
+def test_maps_match_initUndistortRectifyMap(device, n, variant):
+    u = Undistorter(calibration(n, variant), device=device)
+    assert u.refine == 0 and u.opencv == model(n, variant) and u.inverse is None
+    mx, my = u.maps()
+    cx, cy = cv2_maps(u.opencv, SIZE)
+    err = max(np.abs(mx - cx).max(), np.abs(my - cy).max())
+    assert err < MAP_TOL_PX, (n, variant, err)
+    # mapping_error: against the float64 OpenCVModel.maps, every pixel
+    me = u.mapping_error
+    assert me["refine"] == 0 and me["pixels"] == SIZE[0] * SIZE[1] and me["unconverged"] == 0
+    fx, fy = u.opencv.maps(SIZE)
+    e = np.hypot(mx - fx, my - fy)
+    assert abs(e.max() - me["max_px"]) <= 1e-9 and me["max_px"] < MAP_TOL_PX
+    assert abs(np.sqrt(np.mean(e * e)) - me["rms_px"]) <= 1e-9 + 1e-6 * me["rms_px"]
+
+
+# ---------------------------------------------------------------- images
+@pytest.mark.parametrize("channels", [1, 3])
+@pytest.mark.parametrize("n", sorted(DISTS))
+def test_uint8_matches_cv2_remap(device, n, channels):
+    variant = IMAGE_VARIANT[n]
+    u = Undistorter(calibration(n, variant), channels=channels, device=device)
+    shape = (SIZE[1], SIZE[0]) if channels == 1 else (SIZE[1], SIZE[0], channels)
+    img = noise(shape, seed=n + channels)
+    got = u(img)
+    cx, cy = cv2_maps(u.opencv, SIZE)
+    want = cv2.remap(img, cx, cy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    assert max_lsb(got, want) <= 1
+    fx, fy = u.opencv.maps(SIZE)
+    assert max_lsb(got, to_dtype(remap_bilinear(img, fx, fy, "constant", 0.0), np.uint8)) <= 1
+    if n == 14:   # alpha 0: every pixel from inside; check the border semantics elsewhere
+        return
+    # replicate and a non-zero constant: kernel arguments, same program
+    for border, cvb, value in (("replicate", cv2.BORDER_REPLICATE, 0), ("constant", cv2.BORDER_CONSTANT, 37)):
+        ub = Undistorter(calibration(n, variant), channels=channels, border=border,
+                         border_value=value, device=device)
+        got = ub(img)
+        want = cv2.remap(img, cx, cy, cv2.INTER_LINEAR, borderMode=cvb, borderValue=(value,) * 4)
+        assert max_lsb(got, want) <= 1, border
+        ref = to_dtype(remap_bilinear(img, fx, fy, border, value), np.uint8)
+        assert max_lsb(got, ref) <= 1, border
+
+
+@pytest.mark.parametrize("dtype, channels", [(np.uint16, 3), (np.float32, 1), (np.uint8, 4)],
+                         ids=["u16-c3", "f32-c1", "u8-c4"])
+def test_other_pixel_types(device, dtype, channels):
+    """Against the float64 model the difference is the position error times
+    the local gradient (random noise over the whole uint16 range: ~1e-4 px of
+    float32 position error is a few uint16 LSB), so the 1-LSB check is made on
+    the kernel's own maps (the sampler) and the float64 check with that budget."""
+    u = Undistorter(calibration(12, "K"), channels=channels, dtype=dtype, device=device)
+    shape = (SIZE[1], SIZE[0]) if channels == 1 else (SIZE[1], SIZE[0], channels)
+    img = noise(shape, dtype, seed=7)
+    got = u(img)
+    mx, my = u.maps()
+    own = to_dtype(remap_bilinear(img, mx, my), dtype)
+    fx, fy = u.opencv.maps(SIZE)
+    ref = to_dtype(remap_bilinear(img, fx, fy), dtype)
+    f = img.astype(np.float64)
+    step = max(np.abs(np.diff(f, axis=0)).max(), np.abs(np.diff(f, axis=1)).max())
+    budget = 2 * step * u.mapping_error["max_px"]          # |grad| <= 2 steps per px (diagonal)
+    cx, cy = cv2_maps(u.opencv, SIZE)
+    want = cv2.remap(img, cx, cy, cv2.INTER_LINEAR)
+    if np.dtype(dtype).kind == "u":
+        assert max_lsb(got, own) <= 1
+        assert max_lsb(got, ref) <= 1 + budget
+        assert max_lsb(got, want) <= 1 + 2 * budget      # cv2's maps: float32 rounding too
+    else:
+        assert np.abs(got.astype(np.float64) - own).max() <= 1e-4
+        assert np.abs(got.astype(np.float64) - ref).max() <= 1e-5 + budget
+        assert np.abs(got.astype(np.float64) - want).max() <= 1e-5 + 2 * budget
+
+
+@pytest.mark.parametrize("vector_width", [1, 4])
+def test_scalar_and_narrow_vector_paths(device, monkeypatch, vector_width):
+    """GPUs run 1 pixel per work item: the same closed form there (and a width
+    that is no multiple of the vector width: the unaligned stores)."""
+    monkeypatch.setattr(engine_mod, "CPU_VECTOR_WIDTH", vector_width)
+    monkeypatch.setattr(engine_mod, "GPU_VECTOR_WIDTH", vector_width)
+    size = (637, 479)
+    cal = opencv_calibration(model(14, "K"), size)
+    u = Undistorter(cal, channels=3, device=device)
+    assert u.vector_width == vector_width
+    mx, my = u.maps()
+    cx, cy = cv2_maps(u.opencv, size)
+    assert max(np.abs(mx - cx).max(), np.abs(my - cy).max()) < MAP_TOL_PX
+    img = noise((size[1], size[0], 3), seed=3)
+    assert max_lsb(u(img), cv2.remap(img, cx, cy, cv2.INTER_LINEAR)) <= 1
+
+
+def test_large_frame_precision(device):
+    """4096x4096: float32 within 1e-3 px of the float64 model (strided check
+    plus the last row and column)."""
+    size = (4096, 4096)
+    Kb = np.array([[3300.0, 0.0, 2049.37], [0.0, 3290.0, 2046.81], [0.0, 0.0, 1.0]])
+    m = OpenCVModel(Kb, DISTS[14], Kb)
+    u = Undistorter(opencv_calibration(m, size), device=device)
+    mx, my = u.maps()
+    s = 13
+    uu, vv = np.arange(0, 4096, s, dtype=np.float64), np.arange(0, 4096, s, dtype=np.float64)
+    fx, fy = m.distort(uu[None, :], vv[:, None])
+    assert np.hypot(mx[::s, ::s] - fx, my[::s, ::s] - fy).max() < 1e-3
+    last = np.arange(4096, dtype=np.float64)
+    fx, fy = m.distort(last, np.full(4096, 4095.0))
+    assert np.hypot(mx[-1] - fx, my[-1] - fy).max() < 1e-3
+    fx, fy = m.distort(np.full(4096, 4095.0), last)
+    assert np.hypot(mx[:, -1] - fx, my[:, -1] - fy).max() < 1e-3
+
+
+# ------------------------------------------------------------- interface
+def test_framing_and_refine_are_checked(device):
+    cal = calibration(5, "K")
+    for framing in ("fit", "fill"):
+        with pytest.raises(ValueError, match="new_camera_matrix.*alpha"):
+            Undistorter(cal, framing=framing, device=device)
+    for refine in (1, 2):
+        with pytest.raises(ValueError, match="refine"):
+            Undistorter(cal, refine=refine, device=device)
+    u = Undistorter(cal, refine=0, device=device)
+    info = u.info()
+    assert info["model"] == "opencv" and info["refine"] == 0 and info["scale"] == 1.0
+    assert info["mapping_error"]["max_px"] < MAP_TOL_PX
+
+
+def test_cli_correct_with_imported_calibration(device, tmp_path):
+    """``unbend import-opencv`` then ``unbend correct``: the files equal
+    cv2.remap on OpenCV's own maps within 1 LSB."""
+    cal_path = tmp_path / "cam.json"
+    n = 5
+    assert main(["import-opencv", "--K", "612.3,608.9,318.7,243.2",
+                 "--dist", ",".join(str(v) for v in DISTS[n]), "--image-size", "640x480",
+                 "--alpha", "0", "-o", str(cal_path)]) == 0
+    cal = load_calibration(cal_path)
+    assert cal.opencv == model(n, (0.0, False))
+    d = tmp_path / "in"
+    d.mkdir()
+    imgs = {"grey.png": noise((480, 640), seed=1), "colour.png": noise((480, 640, 3), seed=2)}
+    for name, img in imgs.items():
+        assert cv2.imwrite(str(d / name), img)
+    out = tmp_path / "out"
+    assert main(["correct", str(d), "-c", str(cal_path), "-o", str(out), "--device", device,
+                 "-q", "--jobs", "1"]) == 0
+    cx, cy = cv2_maps(cal.opencv, SIZE)
+    for name, img in imgs.items():
+        got = cv2.imread(str(out / name), cv2.IMREAD_UNCHANGED)
+        assert got is not None and got.shape == img.shape
+        assert max_lsb(got, cv2.remap(img, cx, cy, cv2.INTER_LINEAR)) <= 1, name
+    # framing other than 'same': each file fails with the reason, exit code 1
+    assert main(["correct", str(d), "-c", str(cal_path), "-o", str(tmp_path / "o2"),
+                 "--device", device, "-q", "--framing", "fit"]) == 1
+
+
+def test_opencv_defines_switch_steps_by_coefficients():
+    from unbend.host import codegen
+
+    d4 = codegen.opencv_defines(model(4, "K"))
+    assert d4["INVERSE_KIND"] == 1 and (d4["RATIONAL"], d4["PRISM"], d4["TILT"]) == (0, 0, 0)
+    d14 = codegen.opencv_defines(model(14, "K"))
+    assert (d14["RATIONAL"], d14["PRISM"], d14["TILT"]) == (1, 1, 1)
+    assert d14["OCV_K4"] == 0.9 and d14["OCV_S4"] == 0.0007
+    assert d14["OCV_IFX"] == 1.0 / 612.3 and d14["OCV_OX"] == -318.7 / 612.3
+    for v in d14.values():
+        codegen.define("X", v)          # every value is emittable

@@ -98,3 +98,29 @@ def test_unbend_default_beats_opencv_on_held_out_corners(detections, name):
     m_ours, m_best = MEASURED[name]
     assert ours == pytest.approx(m_ours, abs=0.005)
     assert best == pytest.approx(m_best, abs=0.005)
+
+
+@pytest.mark.parametrize("refine", [False, True], ids=["sb-corners", "refined-corners"])
+def test_cli_default_pipeline_beats_every_opencv_model(refine):
+    """The CLI's default pipeline (R3P2, least-squares, rms, rows + columns + diagonals as plumb
+    lines) against all three OpenCV models, fisheye included, on the same detections, both with
+    plain SB corners (shared/data/README.md protocol) and refined corners (the CLI default).
+
+    Measured when written (held-out rows and columns, RMS source px):
+    sb: left 0.1069 vs best OpenCV 0.1113 (5-coef); lane 0.4176 vs 0.4203 (fisheye).
+    refined: left 0.0792 vs 0.0847 (5-coef); lane 0.4393 vs 0.4406 (fisheye).
+    """
+    from unbend.calib.detect import chessboard_lines, corners_to_lines
+    from unbend.calib.measures import straightness
+
+    for name in O.REAL_SETS:
+        d = O.detect_set(DATA, name, refine=refine)
+        train, hold = d.split()
+        T = C.LineSet([l for c in train for l in chessboard_lines(c, (9, 6))])
+        H = C.LineSet([l for c in hold for l in corners_to_lines(c, (9, 6))])
+        ff = C.fit_forward(T, d.image_size)
+        ours = straightness(H.corrected_lines(ff.model), H.lines)["rms"]
+        best = min(r["holdout"]["rms_px"] for r in
+                   (O.opencv_row(k, train, hold, d.image_size) for k in O.OPENCV_KINDS) if r.get("ok"))
+        raw = straightness(H.lines)["rms"]
+        assert ours < best < raw, (name, refine, ours, best)

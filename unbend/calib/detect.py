@@ -227,6 +227,35 @@ def corners_to_lines(corners, pattern=(9, 6)) -> list[np.ndarray]:
 # ---------------------------------------------------------------------------------------------
 
 
+def chessboard_lines(corners, pattern=(9, 6), diagonals: bool = True, min_points: int = 3) -> list[np.ndarray]:
+    """Plumb lines of one chessboard: its rows and columns and, with ``diagonals``,
+    every diagonal and anti-diagonal of the corner grid with at least
+    ``min_points`` corners.
+
+    The corners of a planar grid on a diagonal are collinear in the scene and a
+    projective camera keeps them collinear, so they are plumb lines too.  They
+    constrain the correction in directions the rows and columns do not
+    (measured on shared/data with unbend's R3P2, held-out straightness of rows
+    and columns: lane camera 0.4247 -> 0.4176 px, below OpenCV's best 0.4203;
+    opencv left 0.1044 -> 0.1069 px, OpenCV's best 0.1113).  Rows first, then
+    columns (as :func:`corners_to_lines`), then diagonals.
+    """
+    cols, rows = _check_pattern(pattern)
+    out = corners_to_lines(corners, (cols, rows))
+    if not diagonals:
+        return out
+    g = np.asarray(corners, dtype=np.float64).reshape(rows, cols, 2)
+    for s in range(-(rows - 1), cols):
+        idx = [(i, i + s) for i in range(rows) if 0 <= i + s < cols]
+        if len(idx) >= min_points:
+            out.append(np.array([g[i, j] for i, j in idx]))
+    for s in range(rows + cols - 1):
+        idx = [(i, s - i) for i in range(rows) if 0 <= s - i < cols]
+        if len(idx) >= min_points:
+            out.append(np.array([g[i, j] for i, j in idx]))
+    return out
+
+
 @dataclass
 class ImageDetection:
     """One image: its path, its (W, H) size and its corners (None if not found)."""

@@ -56,6 +56,9 @@ def add_parser(sub, verb):
                    help="--inverse auto: max mapping error over the frame, px (default 0.01)")
     p.add_argument("--holdout", type=int, default=0, metavar="K",
                    help="keep every K-th image (or line) out of the fit and report its straightness")
+    p.add_argument("--no-diagonals", dest="diagonals", action="store_false",
+                   help="fit on the chessboard rows and columns only (default: also its diagonals, "
+                        "which are straight lines too; held-out figures always use rows and columns)")
     p.add_argument("--no-corner-refine", dest="corner_refine", action="store_false",
                    help="skip the cornerSubPix refinement of the chessboard detector's corners "
                         "(default: refine; it lowers held-out straightness on tilted views)")
@@ -102,16 +105,16 @@ def run(args) -> int:
                             refine=args.corner_refine)
         prog.close()
         size = det.image_size
-        from ..calib.detect import corners_to_lines
+        from ..calib.detect import chessboard_lines, corners_to_lines
 
         found = det.found
         used, held = [], []
         for k, d in enumerate(found, start=1):
-            ls = corners_to_lines(d.corners, det.pattern)
             if args.holdout and k % args.holdout == 0:
-                lines_hold += ls
+                lines_hold += corners_to_lines(d.corners, det.pattern)
                 held.append(d.path)
             else:
+                ls = chessboard_lines(d.corners, det.pattern, diagonals=args.diagonals)
                 lines_train += ls
                 idx_train += [k] * len(ls)
                 used.append(d.path)

@@ -75,7 +75,7 @@ def run_demo(views: int = 10, device=None, seed: int = 7, size=DEMO_SIZE, repeat
     import cv2
 
     from ..calib.calibrate import LineSet, calibrate_lines
-    from ..calib.detect import corners_to_lines, detect_chessboard
+    from ..calib.detect import chessboard_lines, corners_to_lines, detect_chessboard
     from ..calib.measures import straightness
     from ..calib.reference import invert, output_positions
     from ..calib.synthetic import random_views, render_chessboard_view
@@ -96,7 +96,7 @@ def run_demo(views: int = 10, device=None, seed: int = 7, size=DEMO_SIZE, repeat
         (test if i % 4 == 3 else train).append((c, true_corners))
     t_render = time.perf_counter() - t0
     say(f"pattern found in {len(train) + len(test)} of {views} views; calibrating")
-    lines = LineSet([l for c, _ in train for l in corners_to_lines(c, (9, 6))])
+    lines = LineSet([l for c, _ in train for l in chessboard_lines(c, (9, 6))])
     t1 = time.perf_counter()
     cal = calibrate_lines(lines, size, model="R3P2DC")
     t_cal = time.perf_counter() - t1

@@ -82,7 +82,11 @@ def run(args) -> int:
     out_path = Path(args.output)
     if not args.images and not args.points:
         raise CalibrationError("give chessboard images or --points LINES.json")
-    inputs = [p for p, _ in expand_inputs(args.images)] if args.images else []
+    from ..workflows.inputs import natural_key
+
+    # natural order (img2 before img10) so --holdout K picks the same images however the
+    # shell expanded the globs
+    inputs = sorted((p for p, _ in expand_inputs(args.images)), key=natural_key) if args.images else []
     if args.images and not inputs:
         raise CalibrationError(f"{', '.join(args.images)}: no image files found")
     for p in inputs + [Path(x) for x in args.points]:
@@ -191,8 +195,10 @@ def run(args) -> int:
 def _print_summary(s: dict) -> None:
     inp = s["inputs"]
     if "images" in inp:
-        print(f"images: {inp['found']} of {inp['images']} with the pattern; "
-              f"{len(inp['used'])} used for the fit, {len(inp['holdout'])} held out")
+        other = len(inp.get("skipped_other_size", []))
+        print(f"images: {inp['found']} of {inp['images']} with the pattern"
+              + (f" ({other} of another size skipped)" if other else "")
+              + f"; {len(inp['used'])} used for the fit, {len(inp['holdout'])} held out")
     if "lines" in inp:
         print(f"line files: {len(inp['line_files'])} with {inp['lines']} lines")
     o = s["optimizer"]

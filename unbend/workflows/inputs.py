@@ -16,6 +16,13 @@ from ..errors import ImageError
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".pnm", ".webp")
 
 
+def natural_key(p) -> list:
+    """Sort key that orders ``img2`` before ``img10`` (digits compare as numbers)."""
+    import re
+
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", str(p))]
+
+
 def _is_image(p: Path) -> bool:
     return p.suffix.lower() in IMAGE_EXTENSIONS
 
@@ -28,7 +35,7 @@ def _safe_relative(rel: PurePath) -> PurePath:
 
 
 def expand_inputs(items, recursive: bool = False, extensions=IMAGE_EXTENSIONS):
-    """Expand files, directories and globs into a sorted, de-duplicated list
+    """Expand files, directories and globs into a naturally sorted (``2`` before ``10``), de-duplicated list
     of ``(Path, PurePath relative)``.
 
     * a file: itself, relative = its name;
@@ -55,7 +62,7 @@ def expand_inputs(items, recursive: bool = False, extensions=IMAGE_EXTENSIONS):
         s = str(item)
         p = Path(s)
         if any(ch in s for ch in "*?[") and not p.exists():
-            matches = sorted(glob.glob(s, recursive=recursive))
+            matches = sorted(glob.glob(s, recursive=recursive), key=natural_key)
             if not matches:
                 raise ImageError(f"{s}: no files match this pattern")
             base = Path(s.split("*")[0].split("?")[0].split("[")[0])
@@ -70,7 +77,7 @@ def expand_inputs(items, recursive: bool = False, extensions=IMAGE_EXTENSIONS):
                     add(mp, rel)
         elif p.is_dir():
             it = p.rglob("*") if recursive else p.iterdir()
-            files = sorted(f for f in it if f.is_file() and f.suffix.lower() in exts)
+            files = sorted((f for f in it if f.is_file() and f.suffix.lower() in exts), key=natural_key)
             for f in files:
                 add(f, f.relative_to(p))
         elif p.exists():

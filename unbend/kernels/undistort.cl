@@ -827,7 +827,49 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #define GATHER(i) { __global const pix_t *p0_ = src + LANE(I0, i), *p1_ = src + LANE(I1, i); \
                     LOAD_CH(i, 0) LOAD_CH(i, 1) LOAD_CH(i, 2) LOAD_CH(i, 3) }
 #endif
+#if DTYPE == 0 && defined(__ENDIAN_LITTLE__)
+    /* uint8: each row's pixel pair (always inside the image: cx <= W - 2) is
+     * read with one or two loads of 2 / 4 bytes instead of one per byte.
+     * Unaligned loads through packed (alignment 1) structs are legal C;
+     * little-endian byte order.  Measured: fewer loads and lane inserts. */
+    {
+        typedef struct __attribute__((packed)) { ushort v; } u16_unaligned;
+        typedef struct __attribute__((packed)) { uint v; } u32_unaligned;
+#define U16AT(p) ((int)((__global const u16_unaligned *)(p))->v)
+#define U32AT(p) ((int)((__global const u32_unaligned *)(p))->v)
+#define BYTE_F(x, k) TO_F(((x) >> (8 * (k))) & 0xFF)
+#if CHANNELS == 1
+        vi P0, P1;
+#define PAIRS(i) LANE(P0, i) = U16AT(src + LANE(I0, i)); LANE(P1, i) = U16AT(src + LANE(I1, i));
+        FOR_LANES(PAIRS)
+        A0_0 = BYTE_F(P0, 0); B0_0 = BYTE_F(P0, 1); A1_0 = BYTE_F(P1, 0); B1_0 = BYTE_F(P1, 1);
+#elif CHANNELS == 3
+        vi X0, Y0, X1, Y1;                           /* R0 G0 B0 R1 | G1 B1 */
+#define PAIRS(i) LANE(X0, i) = U32AT(src + LANE(I0, i)); LANE(Y0, i) = U16AT(src + LANE(I0, i) + 4); \
+                 LANE(X1, i) = U32AT(src + LANE(I1, i)); LANE(Y1, i) = U16AT(src + LANE(I1, i) + 4);
+        FOR_LANES(PAIRS)
+        A0_0 = BYTE_F(X0, 0); A0_1 = BYTE_F(X0, 1); A0_2 = BYTE_F(X0, 2);
+        B0_0 = BYTE_F(X0, 3); B0_1 = BYTE_F(Y0, 0); B0_2 = BYTE_F(Y0, 1);
+        A1_0 = BYTE_F(X1, 0); A1_1 = BYTE_F(X1, 1); A1_2 = BYTE_F(X1, 2);
+        B1_0 = BYTE_F(X1, 3); B1_1 = BYTE_F(Y1, 0); B1_2 = BYTE_F(Y1, 1);
+#else
+        vi X0, Y0, X1, Y1;                           /* RGBA | RGBA */
+#define PAIRS(i) LANE(X0, i) = U32AT(src + LANE(I0, i)); LANE(Y0, i) = U32AT(src + LANE(I0, i) + 4); \
+                 LANE(X1, i) = U32AT(src + LANE(I1, i)); LANE(Y1, i) = U32AT(src + LANE(I1, i) + 4);
+        FOR_LANES(PAIRS)
+        A0_0 = BYTE_F(X0, 0); A0_1 = BYTE_F(X0, 1); A0_2 = BYTE_F(X0, 2); A0_3 = BYTE_F(X0, 3);
+        B0_0 = BYTE_F(Y0, 0); B0_1 = BYTE_F(Y0, 1); B0_2 = BYTE_F(Y0, 2); B0_3 = BYTE_F(Y0, 3);
+        A1_0 = BYTE_F(X1, 0); A1_1 = BYTE_F(X1, 1); A1_2 = BYTE_F(X1, 2); A1_3 = BYTE_F(X1, 3);
+        B1_0 = BYTE_F(Y1, 0); B1_1 = BYTE_F(Y1, 1); B1_2 = BYTE_F(Y1, 2); B1_3 = BYTE_F(Y1, 3);
+#endif
+#undef PAIRS
+#undef BYTE_F
+#undef U32AT
+#undef U16AT
+    }
+#else
     FOR_LANES(GATHER)
+#endif
 #undef GATHER
     CHANNEL(R, A0_0, B0_0, A1_0, B1_0)
 #if CHANNELS > 1

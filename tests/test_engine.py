@@ -87,15 +87,9 @@ def textured(shape, dtype, seed=0) -> np.ndarray:
 
 
 def source_positions(u: Undistorter):
-    """Float64 source positions of the same inverse model + the same Newton
-    steps (or the same tabulated correction, refine mode "grid")."""
+    """Float64 source positions of the same inverse model + the same Newton steps."""
     px, py = output_positions(u.size, u.forward.centre, u.scale)
     x, y = u.inverse.apply(px, py)
-    if u.refine_kind == "grid":
-        knots = engine_mod._grid_knots(u.forward, u.inverse, u.size, u.scale)
-        qy, qx = np.mgrid[0:u.size[1], 0:u.size[0]]
-        dx, dy = engine_mod.grid_correction(knots, qx, qy)
-        return x + dx, y + dy
     return refine_newton(u.forward, px, py, x, y, u.refine)
 
 
@@ -173,13 +167,12 @@ def test_gains_maps_match_float64(device, lens, refine):
 
 # ------------------------------------------------------------- mapping error
 @pytest.mark.parametrize("lens", ["mild", "strong"])
-@pytest.mark.parametrize("refine", [0, "grid", 1, 2])
+@pytest.mark.parametrize("refine", [0, 1, 2])
 def test_maps_within_reported_error(device, lens, refine):
     u = Undistorter(calibration(lens), refine=refine, device=device)
     me = u.mapping_error
     assert set(me) >= {"rms_px", "max_px", "pixels", "refine"}
-    assert (me["refine"], me["refine_kind"]) == ((1, "grid") if refine == "grid" else (refine, "newton"))
-    assert me["pixels"] == W * H and me["stride"] == 1
+    assert me["refine"] == refine and me["pixels"] == W * H and me["stride"] == 1
     mx, my = u.maps()
     assert mx.dtype == np.float32 and mx.shape == (H, W) and my.shape == (H, W)
     px, py = output_positions(u.size, u.forward.centre, u.scale)
@@ -198,35 +191,11 @@ def test_auto_refine_picks_fewest_steps(device, lens, framing):
     u = Undistorter(calibration(lens), framing=framing, device=device)
     assert u.refine == u.mapping_error["refine"]
     assert u.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
-    assert u.refine_kind == u.mapping_error["refine_kind"]
-    modes = engine_mod.REFINE_MODES
-    mode = "grid" if u.refine_kind == "grid" else u.refine
-    for cheaper in modes[:modes.index(mode)]:       # every cheaper mode misses
-        fewer = Undistorter(calibration(lens), framing=framing, refine=cheaper, device=device)
+    if u.refine > 0:
+        fewer = Undistorter(calibration(lens), framing=framing, refine=u.refine - 1, device=device)
         assert fewer.mapping_error["max_px"] > engine_mod.REFINE_TOLERANCE_PX
     if lens == "strong":
         assert u.refine >= 1           # the closed form alone misses 0.01 px on this lens
-
-
-@pytest.mark.parametrize("vector_width", [1, 4, 8])
-def test_grid_refine_code_paths(device, monkeypatch, vector_width):
-    """refine "grid" (closed form + the tabulated exact correction): every
-    vector width, a width that is no multiple of it (the clamped last work
-    item spans three knot columns), against its float64 mirror; and it
-    corrects most of the closed form's error."""
-    monkeypatch.setattr(engine_mod, "CPU_VECTOR_WIDTH", vector_width)
-    monkeypatch.setattr(engine_mod, "GPU_VECTOR_WIDTH", vector_width)
-    w, h = 157, 61
-    cal = calibration("mild", (w, h))
-    u = Undistorter(cal, channels=3, framing="fit", refine="grid", device=device)
-    assert u.vector_width == vector_width and (u.refine, u.refine_kind) == (1, "grid")
-    mx, my = u.maps()
-    x, y = source_positions(u)
-    assert np.hypot(mx - x, my - y).max() < 1e-4           # float32 vs float64, same formula
-    closed = Undistorter(cal, framing="fit", refine=0, device=device).mapping_error["max_px"]
-    assert u.mapping_error["max_px"] < 0.05 * closed
-    img = textured((h, w, 3), np.uint8, seed=12)
-    assert_close_to_reference(u(img), reference_output(u, img), np.uint8)
 
 
 def test_auto_refine_warns_when_two_steps_miss(device, caplog):
@@ -263,29 +232,22 @@ def test_large_frame_precision(device):
     fwd = BrownModel((2049.37, 2046.81), (0.35 / Ln ** 2, 0.15 / Ln ** 4), (0.002 / Ln, -0.001 / Ln),
                      Gain("conic", {"b": 1.05, "alpha": 0.3}))
     cal = Calibration(size, fwd)
-    qy, qx = np.mgrid[0:4096, 0:4096]
-    for refine in (0, "grid", 2):
+    for refine in (0, 2):
         u = Undistorter(cal, refine=refine, device=device)
         mx, my = u.maps()
         assert mx.shape == (4096, 4096)
         s = 13
-        pxa, pya = output_positions(size, fwd.centre, u.scale)
-
-        def mirror(sl):
-            px, py = pxa[sl], pya[sl]
-            x, y = u.inverse.apply(px, py)
-            if refine == "grid":
-                knots = engine_mod._grid_knots(fwd, u.inverse, size, u.scale)
-                dx, dy = engine_mod.grid_correction(knots, qx[sl], qy[sl])
-                return x + dx, y + dy
-            return refine_newton(fwd, px, py, x, y, refine)
-
-        x, y = mirror(np.s_[::s, ::s])
+        px, py = output_positions(size, fwd.centre, u.scale)
+        px, py = px[::s, ::s], py[::s, ::s]
+        x, y = u.inverse.apply(px, py)
+        x, y = refine_newton(fwd, px, py, x, y, refine)
         e = np.hypot(mx[::s, ::s] - x, my[::s, ::s] - y)
         assert e.max() < 1e-3, e.max()
         # the last row / column too (the corners are the worst conditioned)
         for sl in (np.s_[-1, :], np.s_[:, -1]):
-            xe, ye = mirror(sl)
+            pxe, pye = output_positions(size, fwd.centre, u.scale)
+            xe, ye = u.inverse.apply(pxe[sl], pye[sl])
+            xe, ye = refine_newton(fwd, pxe[sl], pye[sl], xe, ye, refine)
             assert np.hypot(mx[sl] - xe, my[sl] - ye).max() < 1e-3
 
 
@@ -395,7 +357,6 @@ def test_bad_out(device):
     ({"framing": "zoom"}, "framing"), ({"border": "wrap"}, "border"),
     ({"border_value": float("nan")}, "border_value"), ({"border_value": 300}, "border_value"),
     ({"refine": 3}, "refine"), ({"refine": True}, "refine"), ({"refine": "2"}, "refine"),
-    ({"refine": 1.0}, "refine"), ({"refine": "grids"}, "refine"),
 ])
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):

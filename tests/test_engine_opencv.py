@@ -99,8 +99,7 @@ def max_lsb(a, b) -> int:
 @pytest.mark.parametrize("n", sorted(DISTS))
 def test_maps_match_initUndistortRectifyMap(device, n, variant):
     u = Undistorter(calibration(n, variant), device=device)
-    assert (u.refine, u.refine_kind) == (0, "newton") and u.inverse is None
-    assert u.opencv == model(n, variant)
+    assert u.refine == 0 and u.opencv == model(n, variant) and u.inverse is None
     mx, my = u.maps()
     cx, cy = cv2_maps(u.opencv, SIZE)
     err = max(np.abs(mx - cx).max(), np.abs(my - cy).max())
@@ -213,7 +212,7 @@ def test_framing_and_refine_are_checked(device):
     for framing in ("fit", "fill"):
         with pytest.raises(ValueError, match="new_camera_matrix.*alpha"):
             Undistorter(cal, framing=framing, device=device)
-    for refine in (1, 2, "grid"):
+    for refine in (1, 2):
         with pytest.raises(ValueError, match="refine"):
             Undistorter(cal, refine=refine, device=device)
     u = Undistorter(cal, refine=0, device=device)

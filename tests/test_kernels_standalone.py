@@ -33,14 +33,12 @@ def test_compiles_standalone(cl_context, name):
         assert names == {"undistort_u8_c1", "maps"}
 
 
-@pytest.mark.parametrize("options", [[], ["-DINVERSE_KIND=1", "-DRATIONAL=1", "-DPRISM=1", "-DTILT=1"],
-                                     ["-DREFINE_GRID=1", "-DGRID_NX=%d" % ((37 - 1) // 8 + 3)]],
-                         ids=["brown", "opencv-all-steps", "grid-of-zeros"])
+@pytest.mark.parametrize("options", [[], ["-DINVERSE_KIND=1", "-DRATIONAL=1", "-DPRISM=1", "-DTILT=1"]],
+                         ids=["brown", "opencv-all-steps"])
 def test_defaults_are_the_identity(cl_context, options):
     """undistort.cl with no options (or the OpenCV path with every optional
-    step on, coefficients at their defaults; or the grid refine mode with a
-    table of zeros): an identity model, so maps() are the pixel grid and the
-    image comes back unchanged."""
+    step on, coefficients at their defaults): an identity model, so maps() are
+    the pixel grid and the image comes back unchanged."""
     import pyopencl as cl
 
     src = cache.kernel_source("undistort.cl")
@@ -52,9 +50,7 @@ def test_defaults_are_the_identity(cl_context, options):
     my = np.empty((h, w), np.float32)
     mx_g = cl.Buffer(cl_context, mf.WRITE_ONLY, mx.nbytes)
     my_g = cl.Buffer(cl_context, mf.WRITE_ONLY, my.nbytes)
-    grid = np.zeros(((h - 1) // 8 + 2, (w - 1) // 8 + 3, 2), np.float32)
-    grid_g = cl.Buffer(cl_context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=grid)
-    prg.maps(q, (w, h), None, mx_g, my_g, np.int32(w), np.int32(h), grid_g)
+    prg.maps(q, (w, h), None, mx_g, my_g, np.int32(w), np.int32(h))
     cl.enqueue_copy(q, mx, mx_g)
     cl.enqueue_copy(q, my, my_g)
     yy, xx = np.mgrid[0:h, 0:w]
@@ -63,7 +59,7 @@ def test_defaults_are_the_identity(cl_context, options):
     src_g = cl.Buffer(cl_context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=img)
     dst_g = cl.Buffer(cl_context, mf.WRITE_ONLY, img.nbytes)
     prg.undistort_u8_c1(q, (w, h), None, src_g, dst_g, np.int32(w), np.int32(h),
-                        np.int32(0), np.float32(0.0), grid_g)
+                        np.int32(0), np.float32(0.0))
     out = np.empty_like(img)
     cl.enqueue_copy(q, out, dst_g)
     assert np.array_equal(out, img)

@@ -19,12 +19,7 @@ the top-left pixel (as OpenCV).  Output pixel ``q`` shows the undistorted
 position ``p = c + (q - c) / scale`` (``c`` the forward model's centre); its
 value is the bilinear sample (thesis Eq 2-2) of the input at the distorted
 position ``inverse(p)`` (thesis ch. 5), refined by 0-2 Newton steps on the
-forward model -- or, refine kind ``"grid"``, corrected by the exact
-(float64 Newton-converged) correction ``x_exact - inverse(p)`` tabulated
-once, at construction, every 8 output pixels and interpolated bilinearly in
-the kernel: the correction is small and smooth, so this costs a fraction of
-a Newton step per pixel and, where it is accurate enough (``refine="auto"``
-measures it like the other modes), replaces one.
+forward model.
 
 OpenCV calibrations (``forward.kind`` ``opencv``, :class:`~unbend.calib.
 opencv_model.OpenCVModel`): the kernel evaluates OpenCV's own closed form for
@@ -53,7 +48,7 @@ from . import codegen
 from .cache import get_program, kernel_source
 from .context import import_cl, resolve, shares_host_memory
 
-__all__ = ["Undistorter", "DTYPES", "BORDERS", "MAX_REFINE", "REFINE_MODES", "REFINE_TOLERANCE_PX"]
+__all__ = ["Undistorter", "DTYPES", "BORDERS", "MAX_REFINE", "REFINE_TOLERANCE_PX"]
 
 log = logging.getLogger(__name__)
 
@@ -62,13 +57,6 @@ DTYPES = {np.dtype(np.uint8): 0, np.dtype(np.uint16): 1, np.dtype(np.float32): 2
 BORDERS = {"constant": 0, "replicate": 1}
 CHANNELS = (1, 3, 4)
 MAX_REFINE = 2
-#: the refine modes in the order ``refine="auto"`` tries them (cheapest first):
-#: closed form only, closed form + tabulated exact correction, 1 and 2 Newton steps
-#: (the kernel's internal mode: 0, "grid", 1, 2; public ``(refine, refine_kind)``:
-#: ``(0, "newton")``, ``(1, "grid")``, ``(1, "newton")``, ``(2, "newton")``)
-REFINE_MODES = (0, "grid", 1, 2)
-#: knot spacing of the ``"grid"`` correction table (output pixels; GRID_STEP in undistort.cl)
-GRID_STEP = 8
 #: ``refine="auto"`` keeps the fewest steps whose worst-case error is below this (pixels)
 REFINE_TOLERANCE_PX = 0.01
 #: frames up to this many pixels are checked at every pixel, larger ones on a stride
@@ -117,53 +105,6 @@ def _reference_opencv(model, size, stride: int):
     return hit
 
 
-def _grid_knots(forward: BrownModel, inverse: BrownModel, size, scale: float):
-    """The ``"grid"`` refine mode's table: float32 ``(ny, nx, 2)`` corrections
-    ``x_exact - inverse(p)`` (pixels) at output pixels ``(8 i, 8 j)``, ``nx =
-    (W - 1) // 8 + 3``, ``ny = (H - 1) // 8 + 2`` (a knot column and row past
-    the frame, so every work item's pixels have knots on both sides); None
-    where the exact inverse fails at some knot (the mode is then unavailable)."""
-    key = ("grid", _model_key(forward), _model_key(inverse), tuple(size), float(scale))
-    with _auto_lock:
-        hit = _ref_cache.get(key)
-    if hit is not None:
-        return hit[0]
-    w, h = size
-    nx, ny = (w - 1) // GRID_STEP + 3, (h - 1) // GRID_STEP + 2
-    qx, qy = np.meshgrid(GRID_STEP * np.arange(nx, dtype=np.float64),
-                         GRID_STEP * np.arange(ny, dtype=np.float64))
-    cx, cy = forward.centre
-    px, py = cx + (qx - cx) / scale, cy + (qy - cy) / scale
-    x0, y0 = inverse.apply(px, py)
-    ok0 = np.isfinite(x0) & np.isfinite(y0)
-    res = invert(forward, px, py, x0=np.where(ok0, x0, px), y0=np.where(ok0, y0, py))
-    knots = None
-    if ok0.all() and res.converged.all():
-        knots = np.ascontiguousarray(np.stack([res.x - x0, res.y - y0], -1), dtype=np.float32)
-    with _auto_lock:
-        if len(_ref_cache) > 8:
-            _ref_cache.clear()
-        _ref_cache[key] = (knots,)
-    return knots
-
-
-def grid_correction(knots: np.ndarray, qx, qy):
-    """Float64 mirror of the kernel's ``"grid"`` interpolation: the correction
-    ``(dx, dy)`` at output pixels ``(qx, qy)`` (integers, inside the frame)
-    from the :func:`_grid_knots` table, bilinear within the cell of knots
-    ``(8 i, 8 j) .. (8 i + 8, 8 j + 8)`` that holds the pixel."""
-    qx = np.asarray(qx, dtype=np.int64)
-    qy = np.asarray(qy, dtype=np.int64)
-    k = knots.astype(np.float64)
-    c, r = qx // GRID_STEP, qy // GRID_STEP
-    tx = ((qx - GRID_STEP * c) / GRID_STEP)[..., None]
-    ty = ((qy - GRID_STEP * r) / GRID_STEP)[..., None]
-    top = k[r, c] + tx * (k[r, c + 1] - k[r, c])
-    bot = k[r + 1, c] + tx * (k[r + 1, c + 1] - k[r + 1, c])
-    d = top + ty * (bot - top)
-    return d[..., 0], d[..., 1]
-
-
 def _reference(forward: BrownModel, inverse: BrownModel, size, scale: float, stride: int):
     """Exact float64 (Newton, ``reference.invert``) source positions on the
     strided output frame.  Newton starts from the float64 closed-form
@@ -206,12 +147,9 @@ class Undistorter:
     border : ``constant`` (taps outside the image take ``border_value``) or
         ``replicate`` (taps are clamped to the nearest edge pixel).
     border_value : a finite number, within the dtype's range for integer types.
-    refine : ``"auto"``; 0, 1, 2 Newton steps on the forward model after
-        the closed-form inverse; or ``"grid"``, one refinement of another
-        kind: the closed-form inverse plus the tabulated exact correction
-        (module docstring).  ``"auto"`` builds the kernel in the modes of
-        :data:`REFINE_MODES` -- no refinement, ``"grid"``, 1 and 2 Newton
-        steps -- and keeps the first whose source positions, computed by
+    refine : ``"auto"`` or 0, 1, 2 Newton steps on the forward model after
+        the closed-form inverse.  ``"auto"`` builds the kernel with 0, then 1,
+        then 2 steps and keeps the first whose source positions, computed by
         the kernel itself (:meth:`maps`), are within 0.01 px (worst case) of
         the exact float64 inverse (``reference.invert``) over the output
         frame -- every pixel for frames up to 4 MP (4 * 1024**2), every
@@ -231,13 +169,9 @@ class Undistorter:
     opencv : the :class:`~unbend.calib.opencv_model.OpenCVModel` of an OpenCV
         calibration (then ``forward`` is the same object and ``inverse`` None),
         else None.
-    refine : the refinement stages the kernel does after the closed form:
-        0, 1 or 2 (an int, for every kind).
-    refine_kind : ``"newton"`` (``refine`` Newton steps per pixel; also for
-        ``refine`` 0) or ``"grid"`` (``refine`` is 1: the tabulated exact
-        correction, module docstring).
+    refine : the Newton steps the kernel does.
     mapping_error : ``{"rms_px", "max_px", "pixels", "stride", "refine",
-        "refine_kind", "unconverged"}``: RMS and worst-case Euclidean distance (source pixels)
+        "unconverged"}``: RMS and worst-case Euclidean distance (source pixels)
         between the kernel's source positions and the exact inverse, over
         ``pixels`` output pixels (``unconverged`` pixels where the exact
         inverse does not exist are left out).  For OpenCV calibrations the
@@ -277,10 +211,8 @@ class Undistorter:
             info = np.iinfo(dt)
             if not info.min <= bv <= info.max:
                 fail("border_value", f"a value in [{info.min}, {info.max}] for {dt.name}", border_value)
-        if refine not in ("auto", "grid") and (isinstance(refine, bool) or
-                                                not isinstance(refine, int) or
-                                                refine not in range(MAX_REFINE + 1)):
-            fail("refine", "'auto', 0, 1, 2 or 'grid'", refine)
+        if refine != "auto" and (isinstance(refine, bool) or refine not in range(MAX_REFINE + 1)):
+            fail("refine", "'auto', 0, 1 or 2", refine)
 
         self.calibration = calibration
         self.channels = int(channels)
@@ -325,8 +257,6 @@ class Undistorter:
         self._lock = threading.Lock()
         self._mapping_error = None
         self._buffers = None
-        self._grid_g = None
-        self._no_grid_g = None
         self.last_event = None
         self.zero_copy = USE_ZERO_COPY and shares_host_memory(self.device)
         vw = CPU_VECTOR_WIDTH if self.device.type & cl.device_type.CPU else GPU_VECTOR_WIDTH
@@ -335,19 +265,13 @@ class Undistorter:
         self.vector_width = vw if vw in (1, 4, 8) else 1
         self._base_defines = self._geometry_defines()
         if self.opencv is not None:
-            self._mode = 0
+            self.refine = 0
         elif refine == "auto":
-            self._mode, self._mapping_error = self._auto_refine()
-        elif refine == "grid":
-            if self._grid_buffer("grid") is None:
-                raise CalibrationError("refine='grid': the forward model cannot be inverted at "
-                                       "every knot of the correction table (it folds over near "
-                                       "the frame); use Newton steps (refine=1 or 2)")
-            self._mode = "grid"
+            self.refine, self._mapping_error = self._auto_refine()
         else:
-            self._mode = int(refine)
-        self._program = self._build(self._mode)
-        self._maps_program = self._build(self._mode, image=False)
+            self.refine = int(refine)
+        self._program = self._build(self.refine)
+        self._maps_program = self._build(self.refine, image=False)
         kname = "undistort_%s_c%d" % ({0: "u8", 1: "u16", 2: "f32"}[DTYPES[dt]], self.channels)
         self._knl = cl.Kernel(self._program, kname)
         self._maps_knl = cl.Kernel(self._maps_program, "maps")
@@ -378,16 +302,12 @@ class Undistorter:
 
     _IMAGE_MACROS = ("DTYPE", "CHANNELS")
 
-    def _build(self, refine, image: bool = True):
-        """The program for refine mode ``refine``.  ``image=False``: the program the
+    def _build(self, refine: int, image: bool = True):
+        """The program for ``refine`` steps.  ``image=False``: the program the
         ``maps`` kernel is taken from, built without the pixel-format macros so
         engines that differ only in dtype or channels share it (and
         its compiled kernel)."""
-        if refine == "grid":
-            defines = dict(self._base_defines, REFINE=0, REFINE_GRID=1,
-                           GRID_NX=(self.size[0] - 1) // GRID_STEP + 3)
-        else:
-            defines = dict(self._base_defines, REFINE=int(refine))
+        defines = dict(self._base_defines, REFINE=int(refine))
         if not image:
             for k in self._IMAGE_MACROS:
                 defines.pop(k)
@@ -404,9 +324,7 @@ class Undistorter:
         if hit is not None:
             return hit[0], dict(hit[1])
         best = None
-        for r in REFINE_MODES:
-            if r == "grid" and self._grid_buffer("grid") is None:
-                continue
+        for r in range(MAX_REFINE + 1):
             err = self._measure(self._build(r, image=False), r)
             best = (r, err)
             if err["max_px"] <= REFINE_TOLERANCE_PX:
@@ -426,57 +344,27 @@ class Undistorter:
             rx, ry, ok = _reference_opencv(self.opencv, self.size, stride)
         else:
             rx, ry, ok = _reference(self.forward, self.inverse, self.size, self.scale, stride)
-        mx, my = self._run_maps(self._cl.Kernel(program, "maps"), refine)
+        mx, my = self._run_maps(self._cl.Kernel(program, "maps"))
         mx = mx[::stride, ::stride].astype(np.float64)
         my = my[::stride, ::stride].astype(np.float64)
         e = np.hypot(mx - rx, my - ry)[ok]
         if e.size == 0:
             raise CalibrationError("the forward model cannot be inverted anywhere on the output frame")
         return {"rms_px": float(np.sqrt(np.mean(e * e))), "max_px": float(e.max()),
-                "pixels": int(e.size), "stride": stride,
-                "refine": 1 if refine == "grid" else int(refine),
-                "refine_kind": "grid" if refine == "grid" else "newton",
+                "pixels": int(e.size), "stride": stride, "refine": int(refine),
                 "unconverged": int(ok.size - np.count_nonzero(ok))}
 
     @property
     def mapping_error(self) -> dict:
         """Worst-case / RMS error of the kernel's source positions (see the class doc)."""
         if self._mapping_error is None:
-            err = self._measure(self._maps_program, self._mode)
+            err = self._measure(self._maps_program, self.refine)
             with self._lock:
                 self._mapping_error = err
         return dict(self._mapping_error)
 
-    def _grid_buffer(self, refine):
-        """The device table of the ``"grid"`` mode (built once), or, for the
-        other modes, a placeholder for the kernels' unused grid argument.
-        None when the grid mode is unavailable (:func:`_grid_knots`)."""
-        cl = self._cl
-        if refine != "grid":
-            if self._no_grid_g is None:
-                self._no_grid_g = cl.Buffer(self.context, cl.mem_flags.READ_ONLY, 8)
-            return self._no_grid_g
-        if self._grid_g is None:
-            knots = _grid_knots(self.forward, self.inverse, self.size, self.scale)
-            if knots is None:
-                self._grid_g = False
-            else:
-                self._grid_g = cl.Buffer(self.context, cl.mem_flags.READ_ONLY |
-                                         cl.mem_flags.COPY_HOST_PTR, hostbuf=knots)
-        return self._grid_g or None
-
-    @property
-    def refine(self) -> int:
-        """Refinement stages after the closed form (0, 1, 2); see :attr:`refine_kind`."""
-        return 1 if self._mode == "grid" else int(self._mode)
-
-    @property
-    def refine_kind(self) -> str:
-        """``"newton"`` or ``"grid"`` (class doc)."""
-        return "grid" if self._mode == "grid" else "newton"
-
     # ----------------------------------------------------------------- call
-    def _run_maps(self, knl, refine):
+    def _run_maps(self, knl):
         cl = self._cl
         w, h = self.size
         mf = cl.mem_flags
@@ -485,7 +373,7 @@ class Undistorter:
         mx_g = cl.Buffer(self.context, mf.WRITE_ONLY, map_x.nbytes)
         my_g = cl.Buffer(self.context, mf.WRITE_ONLY, map_y.nbytes)
         with self._lock:
-            knl.set_args(mx_g, my_g, np.int32(w), np.int32(h), self._grid_buffer(refine))
+            knl.set_args(mx_g, my_g, np.int32(w), np.int32(h))
             cl.enqueue_nd_range_kernel(self.queue, knl, *self._launch_size())
             cl.enqueue_copy(self.queue, map_x, mx_g)
             cl.enqueue_copy(self.queue, map_y, my_g)
@@ -508,7 +396,7 @@ class Undistorter:
         """``(map_x, map_y)``: float32 HxW source positions, exactly those the
         undistort kernel samples (the same OpenCL function computes them).
         Usable with ``cv2.remap``.  Allocates temporary device buffers."""
-        return self._run_maps(self._maps_knl, self._mode)
+        return self._run_maps(self._maps_knl)
 
     @property
     def shape(self) -> tuple:
@@ -547,8 +435,7 @@ class Undistorter:
         src_g = cl.Buffer(self.context, flags_in, nbytes)
         dst_g = cl.Buffer(self.context, flags_out, nbytes)
         self._knl.set_args(src_g, dst_g, np.int32(w), np.int32(h),
-                           np.int32(BORDERS[self.border]), np.float32(self.border_value),
-                           self._grid_buffer(self._mode))
+                           np.int32(BORDERS[self.border]), np.float32(self.border_value))
         self._buffers = (src_g, dst_g)
         self._buffer_bytes = 2 * nbytes
 
@@ -616,7 +503,6 @@ class Undistorter:
             "border": self.border,
             "border_value": self.border_value,
             "refine": self.refine,
-            "refine_kind": self.refine_kind,
             "mapping_error": self.mapping_error,
             "zero_copy": self.zero_copy,
             "vector_width": self.vector_width,
@@ -626,4 +512,4 @@ class Undistorter:
     def __repr__(self) -> str:
         w, h = self.size
         return (f"Undistorter({w}x{h}, channels={self.channels}, dtype={self.dtype.name}, "
-                f"framing={self.framing!r}, refine={self.refine}, refine_kind={self.refine_kind!r}, device={self.device.name.strip()!r})")
+                f"framing={self.framing!r}, refine={self.refine}, device={self.device.name.strip()!r})")

@@ -15,11 +15,6 @@
  *   d   = D_inv(xi)                     (inverse model's normalised displacement, Eq 6-1)
  *   REFINE times:  e = d + D_fwd(t + d);  d -= J_fwd(t + d)^-1 e   (Newton)
  *   source position x_d = p + L d = q + b,  b = a (1/s - 1) + L d
- *   REFINE_GRID instead of Newton steps: b += the bilinear interpolation of
- *   the exact correction (x_exact - x_closed) tabulated every GRID_STEP = 8
- *   output pixels (the correction is small and smooth, so a coarse table of
- *   it is accurate where one of the whole map would not be; the host
- *   measures the result like every other mode)
  * Working with the offset b keeps float32 well conditioned on big frames.
  *
  * With INVERSE_KIND 1 (an OpenCV calibration) the source position is instead
@@ -56,17 +51,6 @@
 #ifndef REFINE
 #define REFINE 0             /* Newton steps on the forward model: 0, 1, 2 */
 #endif
-#ifndef REFINE_GRID
-#define REFINE_GRID 0        /* 1: add the exact correction (Newton-converged source position
-                                minus closed form, float64 on the host) interpolated
-                                bilinearly from knots every GRID_STEP output pixels */
-#endif
-#ifndef GRID_NX
-#define GRID_NX 3            /* knot columns: (W - 1) / GRID_STEP + 3 (the grid argument holds
-                                GRID_NX * ((H - 1) / GRID_STEP + 2) (dx, dy) pairs, row-major) */
-#endif
-#define GRID_SHIFT 3
-#define GRID_STEP (1 << GRID_SHIFT)
 #ifndef VW
 #define VW 1                 /* output pixels per work item (one vector), along x: 1, 4 or 8
                                 (16 crashes PoCL on AVX2: the 512-bit vector ABI);
@@ -536,39 +520,6 @@ INLINE void brown_eval(const vf x, const vf y,
 #define INV_ARGS INV_NR, ki, INV_NT, pi_, INV_GAIN, INV_GA, INV_GB, INV_GC, INV_GALPHA, INV_GCA, INV_GSA
 #define FWD_ARGS FWD_NR, kf, FWD_NT, pf, FWD_GAIN, FWD_GA, FWD_GB, FWD_GC, FWD_GALPHA, FWD_GCA, FWD_GSA
 
-#if REFINE_GRID && INVERSE_KIND == 0
-/* The tabulated correction at output pixels (u, v): knots at multiples of
- * GRID_STEP; first along y on knot row r (one scalar lerp per knot column),
- * then along x per lane.  The VW pixels of a work item start at u0 (a
- * multiple of VW, except the last work item of a row, which is clamped), so
- * they lie within knot columns c .. c + 2: three columns, chosen per lane. */
-INLINE void grid_correction(__global const float *restrict grid, const vi u, const int v,
-                            vf *bx, vf *by)
-{
-    const int u0 = LANE(u, 0);
-    const int c = u0 >> GRID_SHIFT, r = v >> GRID_SHIFT;
-    const float ty = (float)(v & (GRID_STEP - 1)) * (1.0f / GRID_STEP);
-    __global const float *g0 = grid + 2 * (r * GRID_NX + c);
-    __global const float *g1 = g0 + 2 * GRID_NX;
-    const float x0 = g0[0] + ty * (g1[0] - g0[0]), y0 = g0[1] + ty * (g1[1] - g0[1]);
-    const float x1 = g0[2] + ty * (g1[2] - g0[2]), y1 = g0[3] + ty * (g1[3] - g0[3]);
-#if VW > 1
-    const float x2 = g0[4] + ty * (g1[4] - g0[4]), y2 = g0[5] + ty * (g1[5] - g0[5]);
-    const vf t = TO_F(u - (c << GRID_SHIFT)) * (1.0f / GRID_STEP);     /* [0, 2) */
-    const vi hi = t >= 1.0f;
-    const vf tt = hi ? t - 1.0f : t;
-    const vf ax = hi ? (vf)(x1) : (vf)(x0), bxk = hi ? (vf)(x2) : (vf)(x1);
-    const vf ay = hi ? (vf)(y1) : (vf)(y0), byk = hi ? (vf)(y2) : (vf)(y1);
-    *bx += ax + tt * (bxk - ax);
-    *by += ay + tt * (byk - ay);
-#else
-    const float tt = (float)(u - (c << GRID_SHIFT)) * (1.0f / GRID_STEP);
-    *bx += x0 + tt * (x1 - x0);
-    *by += y0 + tt * (y1 - y0);
-#endif
-}
-#endif
-
 /* The one coordinate function of both kernels: the source offsets (bx, by)
  * of the output pixels (u, v) (u: VW columns, v: one row); the source
  * positions are (u + bx, v + by). */
@@ -581,8 +532,7 @@ INLINE void grid_correction(__global const float *restrict grid, const vi u, con
  *   [(X, Y, W) = T (xd, yd, 1), xd = X / W, yd = Y / W  (W == 0: no division)]  (TILT)
  *   source = (fx xd + cx, fy yd + cy)
  * The y terms are per row (scalars). */
-INLINE void source_offset(__global const float *restrict grid, const vi u, const int v,
-                          vf *bx, vf *by)
+INLINE void source_offset(const vi u, const int v, vf *bx, vf *by)
 {
     const vf fu = TO_F(u);
     const vf x = fu * OCV_IFX + OCV_OX;
@@ -613,8 +563,7 @@ INLINE void source_offset(__global const float *restrict grid, const vi u, const
     *by = (OCV_FY * yd + OCV_CY) - (float)v;
 }
 #else
-INLINE void source_offset(__global const float *restrict grid, const vi u, const int v,
-                          vf *bx, vf *by)
+INLINE void source_offset(const vi u, const int v, vf *bx, vf *by)
 {
     const float ki[9] = {INV_K1, INV_K2, INV_K3, INV_K4, INV_K5, INV_K6, INV_K7, INV_K8, INV_K9};
     const float pi_[9] = {INV_P1, INV_P2, INV_P3, INV_P4, INV_P5, INV_P6, INV_P7, INV_P8, INV_P9};
@@ -643,9 +592,6 @@ INLINE void source_offset(__global const float *restrict grid, const vi u, const
 #else
     *bx = LEN * dx;
     *by = LEN * dy;
-#endif
-#if REFINE_GRID
-    grid_correction(grid, u, v, bx, by);
 #endif
 }
 #endif /* INVERSE_KIND */
@@ -932,17 +878,15 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
     const vi u = ub + LANES
 
 /* Undistort one image: dst (H x W x CHANNELS) from src (same size, W >= max(2, VW)).
- * border: 0 constant (taps outside take border_value), 1 replicate.
- * grid: the REFINE_GRID knots (unused otherwise: any buffer). */
+ * border: 0 constant (taps outside take border_value), 1 replicate. */
 __kernel void KNAME(DTNAME, CHANNELS)(__global const pix_t *restrict src,
                                       __global pix_t *restrict dst,
                                       const int W, const int H,
-                                      const int border, const float border_value,
-                                      __global const float *restrict grid)
+                                      const int border, const float border_value)
 {
     ROW_AND_COLUMNS;
     vf bx, by;
-    source_offset(grid, u, v, &bx, &by);
+    source_offset(u, v, &bx, &by);
     /* the common case first: every lane's 2x2 neighbourhood inside (NaN: not) */
     const vi in = (bx >= TO_F(-u)) & (bx < TO_F(W - 1 - u)) &
                   (by >= (float)(-v)) & (by < (float)(H - 1 - v));
@@ -954,11 +898,11 @@ __kernel void KNAME(DTNAME, CHANNELS)(__global const pix_t *restrict src,
 
 /* The source positions the undistort kernel samples, as float32 maps (W >= VW). */
 __kernel void maps(__global float *restrict map_x, __global float *restrict map_y,
-                   const int W, const int H, __global const float *restrict grid)
+                   const int W, const int H)
 {
     ROW_AND_COLUMNS;
     vf bx, by;
-    source_offset(grid, u, v, &bx, &by);
+    source_offset(u, v, &bx, &by);
     const vf mx = TO_F(u) + bx, my = (float)v + by;
     const int first = v * W + ub;
     __global float *qx = map_x + first, *qy = map_y + first;

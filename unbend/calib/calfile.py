@@ -82,7 +82,7 @@ from pathlib import Path
 from typing import Any
 
 from .._validate import finite_float, image_size as _image_size
-from ..errors import CalibrationError
+from ..errors import CalibrationError, ConvergenceError
 from .model import GAIN_PARAMS, BrownModel, Gain
 from .opencv_model import OpenCVModel, model_from_dict
 
@@ -121,6 +121,7 @@ class Calibration:
     opencv: OpenCVModel | None = None
     _inverse_cache: dict = field(default_factory=dict, repr=False, compare=False)
     _lock: Any = field(default_factory=threading.Lock, repr=False, compare=False)
+    _checked: dict = field(default_factory=dict, repr=False, compare=False)
 
     def inverse_for(self, framing: str = "same", spec: str | None = None):
         """``(inverse_model, domain)`` valid for ``framing``.
@@ -128,6 +129,13 @@ class Calibration:
         Returns the stored inverse when its domain matches; otherwise fits one
         for that framing (same shape as the stored inverse, R3P2 if none) and
         caches it on this object.
+
+        First checks, once per framing, that the calibration can be used at all
+        (:meth:`check_invertible`): a model that folds over, cannot be inverted
+        over the output frame, or whose coefficients a float32 kernel cannot
+        hold raises :class:`CalibrationError` naming the file and where.  The
+        engine gets its inverse here, so it never builds a kernel for such a
+        model.
         """
         from .inverse import fit_inverse
 
@@ -136,6 +144,7 @@ class Calibration:
                 f"{self.source or '<calibration>'}: forward.kind 'opencv': this calibration has no "
                 f"Brown inverse to fit; its undistorted -> distorted map is OpenCV's closed form "
                 f"(Calibration.opencv: distort(), maps())")
+        scale = self.check_invertible(framing)
         if spec is None and self.inverse is not None and self.domain.get("framing") == framing:
             return self.inverse, dict(self.domain)
         if spec is None:
@@ -145,10 +154,49 @@ class Calibration:
             hit = self._inverse_cache.get(key)
             if hit is None:
                 gain = self.inverse.gain.kind if self.inverse is not None else None
-                fitted = fit_inverse(self.forward, self.image_size, framing, spec=spec, gain=gain)
+                try:
+                    fitted = fit_inverse(self.forward, self.image_size, framing, spec=spec,
+                                         gain=gain, scale=scale)
+                except (CalibrationError, ConvergenceError) as e:
+                    raise CalibrationError(f"{self.source or '<calibration>'}: forward: {e}") from None
                 hit = (fitted.model, fitted.domain)
                 self._inverse_cache[key] = hit
         return hit
+
+    def check_invertible(self, framing: str = "same") -> float:
+        """Check that this (Brown) calibration can correct images in ``framing``;
+        return the framing scale.
+
+        Raises :class:`CalibrationError` naming the file and the field or the
+        place, for:
+
+        * a centre or a coefficient the float32 kernel cannot hold: a centre
+          beyond +-2**31 px, or a coefficient that overflows float32 in the
+          normalised units the engine uses (``BrownModel.normalised``, r over
+          half the frame diagonal) -- e.g. ``radial: [1e308]`` loads (finite
+          float64) but is refused here;
+        * a forward map that folds over inside the source frame (the Jacobian
+          determinant of Eq 6-1 is <= 0 somewhere: ``inverse.fold_check``, the
+          same test ``unbend calibrate`` applies before writing a file);
+        * a forward map without an inverse over the output frame of
+          ``framing``: the float64 Newton inverse (``reference.invert``) fails
+          at some of up to 64 x 64 sampled output pixels (edges included) --
+          the test ``fit_inverse`` applies to its grid, applied to stored
+          inverses too;
+        * a stored inverse whose ``domain.scale`` is not the scale this
+          framing gives the forward model, or that lands further than the
+          frame diagonal from the exact inverse.
+
+        Done once per framing (cached); a few milliseconds.
+        """
+        with self._lock:
+            hit = self._checked.get(framing)
+        if hit is not None:
+            return hit
+        scale = _check_invertible(self, framing)
+        with self._lock:
+            self._checked[framing] = scale
+        return scale
 
     def to_dict(self) -> dict:
         out: dict = _jsonable(dict(self.extra))
@@ -166,6 +214,106 @@ class Calibration:
             out["inverse"] = inv
         out["fit"] = _jsonable(self.fit)
         return out
+
+
+#: float32's largest finite value: what a kernel constant may be
+_F32_MAX = 3.4028234663852886e38
+#: the kernel keeps the rounded centre in an int32
+_CENTRE_LIMIT = 2.0 ** 31 - 1
+#: output pixels per axis sampled by the invertibility check (edges included)
+_CHECK_GRID = 64
+
+
+def _check_invertible(cal: "Calibration", framing: str) -> float:
+    """:meth:`Calibration.check_invertible`; returns the framing scale."""
+    import numpy as np
+
+    from .inverse import FRAMINGS, fold_check, framing_scale
+    from .reference import invert, output_positions
+
+    src = cal.source or "<calibration>"
+    if framing not in FRAMINGS:
+        raise CalibrationError(f"{src}: framing: expected one of {', '.join(FRAMINGS)}, got {framing!r}")
+    w, h = (int(v) for v in cal.image_size)
+    L = 0.5 * math.hypot(w, h)
+    models = [("forward", cal.forward)] + ([("inverse", cal.inverse)] if cal.inverse is not None else [])
+    for name, m in models:
+        _check_kernel_range(src, name, m, L)
+    with np.errstate(all="ignore"):
+        fold = fold_check(cal.forward, (w, h))
+        if fold is not None:
+            raise CalibrationError(
+                f"{src}: forward: the correction folds the frame over near ({fold[0]:.1f}, "
+                f"{fold[1]:.1f}) px (Jacobian determinant {fold[2]:.3g} <= 0), so it has no inverse "
+                f"there and no image can be corrected with it; recalibrate (unbend calibrate "
+                f"refuses such fits) or use a model with fewer terms")
+        try:
+            scale = framing_scale(cal.forward, (w, h), framing)
+        except CalibrationError as e:
+            raise CalibrationError(f"{src}: forward: {e}") from None
+        stored_scale = None
+        if cal.inverse is not None and cal.domain.get("framing") == framing:
+            stored_scale = float(cal.domain.get("scale", 1.0))
+        px, py = output_positions((w, h), cal.forward.centre, scale)
+        iy = np.unique(np.linspace(0, h - 1, min(h, _CHECK_GRID)).round().astype(int))
+        ix = np.unique(np.linspace(0, w - 1, min(w, _CHECK_GRID)).round().astype(int))
+        px, py = px[np.ix_(iy, ix)], py[np.ix_(iy, ix)]
+        res = invert(cal.forward, px, py)
+    if res.n_failed:
+        bad = np.flatnonzero(~res.converged.ravel())[:3]
+        where = ", ".join(f"output pixel ({ix[i % ix.size]}, {iy[i // ix.size]})" for i in bad)
+        raise CalibrationError(
+            f"{src}: forward: the correction cannot be inverted at {res.n_failed} of "
+            f"{res.converged.size} sampled output pixels of the {framing!r} frame (scale "
+            f"{scale:.6g}), e.g. {where}: no source position maps there (the model folds over "
+            f"or runs away beyond the frame); recalibrate, use a model with fewer terms, or "
+            f"another framing")
+    if stored_scale is not None and not abs(stored_scale - scale) <= 1e-6 * scale:
+        # the stored inverse was fitted for another output frame than this forward
+        # model's framing gives: using it would frame the image differently
+        raise CalibrationError(
+            f"{src}: inverse.domain.scale: {stored_scale!r} is not the {framing!r} scale of the "
+            f"forward model ({scale:.9g}): the stored inverse was fitted for another frame; "
+            f"remove \"inverse\" from the file to have it refitted")
+    if cal.inverse is not None and cal.domain.get("framing") == framing:
+        # a stored inverse that lands further than the frame diagonal from the exact
+        # inverse does not invert this forward model at all (Newton steps cannot save it)
+        with np.errstate(all="ignore"):
+            x, y = cal.inverse.apply(px, py)
+            miss = np.hypot(x - res.x, y - res.y)
+        worst = np.argmax(np.where(np.isfinite(miss), miss, np.inf))
+        if not miss.ravel()[worst] <= 2.0 * L:
+            i = int(worst)
+            raise CalibrationError(
+                f"{src}: inverse: does not invert the forward model: at output pixel "
+                f"({ix[i % ix.size]}, {iy[i // ix.size]}) it gives a source position "
+                f"{miss.ravel()[i]:.3g} px from the exact one (more than the frame diagonal, "
+                f"{2.0 * L:.4g} px); remove \"inverse\" from the file to have it refitted")
+    return scale
+
+
+def _check_kernel_range(src: str, name: str, m: BrownModel, L: float) -> None:
+    """Coefficients and centre representable by the float32/int32 kernel constants."""
+    for i, c in enumerate(m.centre):
+        if not abs(c) <= _CENTRE_LIMIT:
+            raise CalibrationError(f"{src}: {name}.centre[{i}]: expected a position within "
+                                   f"+-{_CENTRE_LIMIT:.0f} px (the kernel's int32), got {c!r}")
+    terms = [(f"radial[{i}]", k, 2 * (i + 1)) for i, k in enumerate(m.radial)]
+    terms += [(f"tangential[{j}]", p, 1 if j < 2 else 2 * (j - 1)) for j, p in enumerate(m.tangential)]
+    for field_, v, power in terms:
+        try:
+            n = v * L ** power
+        except OverflowError:
+            n = math.inf
+        if not abs(n) <= _F32_MAX:
+            raise CalibrationError(
+                f"{src}: {name}.{field_}: {v!r} is too large for the kernel: in the normalised "
+                f"units it runs in (r over {L:.6g} px, half the frame diagonal) it is {n:.3g}, "
+                f"beyond float32 (|x| <= 3.4e38)")
+    for pname, v in m.gain.params.items():
+        if pname != "alpha" and not abs(v) <= _F32_MAX:
+            raise CalibrationError(f"{src}: {name}.gain.{pname}: {v!r} is beyond float32 "
+                                   f"(|x| <= 3.4e38), the kernel's precision")
 
 
 def _spec_name(model: BrownModel) -> str:
@@ -411,7 +559,16 @@ def save_calibration(cal: Calibration, path) -> None:
     """Write ``cal`` to ``path`` atomically (temporary file + rename)."""
     doc = cal.to_dict()
     calibration_from_dict(json.loads(json.dumps(doc)), str(path))  # never write what we cannot read
-    atomic_write_text(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
+    if len(text.encode("utf-8")) > MAX_FILE_BYTES:
+        # indentation can push a large (but loadable) document past the size limit of
+        # load_calibration; the compact form is the same document
+        text = json.dumps(doc, separators=(",", ":"), allow_nan=False) + "\n"
+        if len(text.encode("utf-8")) > MAX_FILE_BYTES:
+            raise CalibrationError(f"{path}: the calibration would be {len(text.encode('utf-8'))} "
+                                   f"bytes, over the {MAX_FILE_BYTES} a calibration file may be "
+                                   f"(trim the fit statistics or extra keys); nothing was written")
+    atomic_write_text(path, text)
 
 
 def atomic_write_text(path, text: str) -> None:

@@ -4,8 +4,10 @@ Each verb lives in its own module under :mod:`unbend.cli` with two functions:
 ``add_parser(subparsers)`` and ``run(args) -> int``.  This module only wires
 them up and turns unbend's own errors into one clear line and an exit code:
 
-* 0: success; 1: the job ran but something failed (e.g. some files);
-* 2: bad usage or bad input (a clear message names the file and the problem);
+* 0: success; 1: the job ran but something failed (e.g. some files), or an
+  output could not be written (a full disk: one line, no traceback);
+* 2: bad usage or bad input (a clear message names the file and the problem),
+  or an OpenCL failure (with what to try);
 * 130: interrupted (Ctrl-C), with nothing half-written left behind.
 """
 from __future__ import annotations
@@ -76,6 +78,20 @@ def main(argv=None) -> int:
         return 2
     except BrokenPipeError:
         return 1
+    except OSError as e:
+        # e.g. a full disk while saving a calibration: one line, not a traceback
+        # (outputs are written atomically, so nothing half-written is left)
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"unbend {args.verb}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 1
+    except Exception as e:
+        if type(e).__module__.split(".")[0] != "pyopencl":
+            raise
+        # an OpenCL failure the engine did not translate (e.g. an allocation failure)
+        print(f"unbend {args.verb}: error: OpenCL: {type(e).__name__}: {e} -- try a smaller "
+              f"image, another device (--device, PYOPENCL_CTX; `unbend info` lists them), or "
+              f"fewer engines at once", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

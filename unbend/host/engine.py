@@ -43,7 +43,7 @@ from ..calib.calfile import Calibration, load_calibration
 from ..calib.inverse import FRAMINGS, framing_scale
 from ..calib.model import BrownModel
 from ..calib.reference import invert, output_positions
-from ..errors import CalibrationError, ImageError
+from ..errors import CalibrationError, ImageError, OpenCLError
 from . import codegen
 from .cache import get_program, kernel_source
 from .context import import_cl, resolve, shares_host_memory
@@ -263,6 +263,7 @@ class Undistorter:
         while vw > w:
             vw //= 2
         self.vector_width = vw if vw in (1, 4, 8) else 1
+        self._check_device_memory()
         self._base_defines = self._geometry_defines()
         if self.opencv is not None:
             self.refine = 0
@@ -275,6 +276,45 @@ class Undistorter:
         kname = "undistort_%s_c%d" % ({0: "u8", 1: "u16", 2: "f32"}[DTYPES[dt]], self.channels)
         self._knl = cl.Kernel(self._program, kname)
         self._maps_knl = cl.Kernel(self._maps_program, "maps")
+
+    # ------------------------------------------------------------ memory
+    def _frame_bytes(self) -> int:
+        w, h = self.size
+        return w * h * self.channels * self.dtype.itemsize
+
+    def _check_device_memory(self) -> None:
+        """:class:`OpenCLError` at construction when the device cannot hold
+        this engine's buffers (one frame in, one out; the float32 maps the
+        accuracy check uses): a buffer beyond ``max_mem_alloc_size`` or a total
+        beyond ``global_mem_size``."""
+        w, h = self.size
+        frame = self._frame_bytes()
+        biggest = max(frame, 4 * w * h)
+        dev = self.device
+        limit, total = int(dev.max_mem_alloc_size), int(dev.global_mem_size)
+        if biggest > limit:
+            raise OpenCLError(self._memory_message(biggest, "one buffer of"))
+        if 2 * frame > total:
+            raise OpenCLError(self._memory_message(2 * frame, "buffers of"))
+
+    def _memory_message(self, nbytes: int, what: str) -> str:
+        w, h = self.size
+        dev = self.device
+        return (f"{dev.name.strip()}: a {w}x{h}x{self.channels} {self.dtype.name} engine needs "
+                f"{what} {nbytes} bytes; the device allows {int(dev.max_mem_alloc_size)} bytes "
+                f"per buffer (max_mem_alloc_size) and {int(dev.global_mem_size)} in all "
+                f"(global_mem_size) -- correct the image in tiles, use a smaller dtype, or choose "
+                f"a device with more memory (--device, PYOPENCL_CTX; `unbend info` lists them)")
+
+    def _buffer(self, flags, nbytes: int):
+        """``cl.Buffer``; an allocation the device refuses raises
+        :class:`OpenCLError` naming the bytes, the device's limits and the fix."""
+        cl = self._cl
+        try:
+            return cl.Buffer(self.context, flags, nbytes)
+        except (cl.LogicError, cl.MemoryError, cl.RuntimeError) as e:
+            raise OpenCLError(f"{self._memory_message(nbytes, 'one buffer of')} "
+                              f"[{type(e).__name__}: {e}]") from None
 
     # ------------------------------------------------------------ compile
     def _geometry_defines(self) -> dict:
@@ -370,8 +410,8 @@ class Undistorter:
         mf = cl.mem_flags
         map_x = np.empty((h, w), np.float32)
         map_y = np.empty((h, w), np.float32)
-        mx_g = cl.Buffer(self.context, mf.WRITE_ONLY, map_x.nbytes)
-        my_g = cl.Buffer(self.context, mf.WRITE_ONLY, map_y.nbytes)
+        mx_g = self._buffer(mf.WRITE_ONLY, map_x.nbytes)
+        my_g = self._buffer(mf.WRITE_ONLY, map_y.nbytes)
         with self._lock:
             knl.set_args(mx_g, my_g, np.int32(w), np.int32(h))
             cl.enqueue_nd_range_kernel(self.queue, knl, *self._launch_size())
@@ -413,8 +453,15 @@ class Undistorter:
                              f"got {type(image).__name__}")
         c = self.channels
         shape_ok = (image.ndim == 3 and image.shape[2] == c) or (c == 1 and image.ndim == 2)
+        if (not image.dtype.isnative and image.dtype.newbyteorder("=") == self.dtype
+                and shape_ok):
+            # the same type in the other byte order (e.g. big-endian '>u2' from a
+            # FITS or raw reader): converted to native order, the result is native
+            image = image.astype(self.dtype)
         if image.dtype != self.dtype or not shape_ok:
-            raise ImageError(f"image: expected {self._expected()}, got {image.dtype.name} "
+            got = image.dtype.name if image.dtype.isnative else \
+                f"{image.dtype.name} in non-native byte order ({image.dtype.str})"
+            raise ImageError(f"image: expected {self._expected()}, got {got} "
                              f"{tuple(image.shape)}")
         w, h = self.size
         if image.shape[:2] != (h, w):
@@ -432,8 +479,8 @@ class Undistorter:
         if self.zero_copy:
             flags_in |= mf.ALLOC_HOST_PTR
             flags_out |= mf.ALLOC_HOST_PTR
-        src_g = cl.Buffer(self.context, flags_in, nbytes)
-        dst_g = cl.Buffer(self.context, flags_out, nbytes)
+        src_g = self._buffer(flags_in, nbytes)
+        dst_g = self._buffer(flags_out, nbytes)
         self._knl.set_args(src_g, dst_g, np.int32(w), np.int32(h),
                            np.int32(BORDERS[self.border]), np.float32(self.border_value))
         self._buffers = (src_g, dst_g)

@@ -212,6 +212,10 @@ class UndistorterCache:
         self.options = {"framing": framing, "border": border, "border_value": border_value,
                         "refine": refine}
         self.device = device
+        if calibration.opencv is None and framing in ("same", "fit", "fill"):
+            # a calibration no engine can use (it folds over, cannot be inverted over the
+            # frame, overflows the kernel's float32) fails here, before any file is read
+            calibration.inverse_for(framing)
         self._init_state()
 
     def _init_state(self):
@@ -354,8 +358,28 @@ def check_output_dir(outdir) -> Path:
     return d
 
 
+#: the longest final name kept whole in a temporary name (file names are at
+#: most 255 bytes on common file systems; the temporary name adds ~22)
+_TEMP_NAME_BYTES = 200
+
+
+def temp_stem(final: str) -> str:
+    """The ``<final name>`` part of the temporary names for ``final``: the
+    name itself, or for names too long to carry the temporary suffix as well,
+    its first characters plus a hash of the whole name."""
+    if len(final.encode("utf-8", "surrogateescape")) <= _TEMP_NAME_BYTES:
+        return final
+    import hashlib
+
+    digest = hashlib.sha1(final.encode("utf-8", "surrogateescape")).hexdigest()[:16]
+    head = final
+    while len(head.encode("utf-8", "surrogateescape")) > 100:
+        head = head[:-1]
+    return f"{head}~{digest}"
+
+
 def _is_temp_of(name: str, final: str) -> bool:
-    return name.startswith("." + final + ".") and name.endswith(TEMP_SUFFIX)
+    return name.startswith("." + temp_stem(final) + ".") and name.endswith(TEMP_SUFFIX)
 
 
 def clean_stale_temps(outputs: Iterable) -> list:
@@ -372,14 +396,15 @@ def clean_stale_temps(outputs: Iterable) -> list:
             entries = list(os.scandir(d))
         except OSError:
             continue
+        stems = {temp_stem(n) for n in names}
         for e in entries:
             n = e.name
             if not n.endswith(TEMP_SUFFIX) or not n.startswith("."):
                 continue
-            # ".<final>.<8 random chars>.unbend-tmp"
+            # ".<temp_stem(final)>.<8 random chars>.unbend-tmp"
             stem = n[1:-len(TEMP_SUFFIX)]
             final = stem.rsplit(".", 1)[0] if "." in stem else ""
-            if final in names:
+            if final in stems:
                 try:
                     os.unlink(e.path)
                     removed.append(e.path)
@@ -486,7 +511,8 @@ def atomic_write_bytes(dest, data: bytes, *, durable: bool = True, cancel=None) 
     rename.  ``cancel`` (an Event) set before the rename aborts the write
     (:class:`_Cancelled`)."""
     dest = Path(dest)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=TEMP_SUFFIX, dir=dest.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{temp_stem(dest.name)}.", suffix=TEMP_SUFFIX,
+                               dir=dest.parent)
     try:
         try:
             os.fchmod(fd, _file_mode())
@@ -513,6 +539,20 @@ def atomic_write_bytes(dest, data: bytes, *, durable: bool = True, cancel=None) 
 
 class _Cancelled(Exception):
     pass
+
+
+def _check_inside(dest: Path, outdir) -> None:
+    """:class:`OutputError` unless ``dest``'s directory resolves inside ``outdir``.
+
+    The relative path has no ``..`` (:func:`output_path`), but a symbolic link
+    already inside the output tree (``out/sub -> /elsewhere``) would carry the
+    write, and the directories created for it, outside; checked before
+    anything is created."""
+    root = os.path.realpath(outdir)
+    real = os.path.realpath(dest.parent)
+    if real != root and not real.startswith(root.rstrip(os.sep) + os.sep):
+        raise OutputError(f"refusing to write {dest}: its directory resolves to {real}, outside "
+                          f"the output directory {root} (a symbolic link in the output tree?)")
 
 
 def process_one(path, rel, outdir, get_undistorter: Callable, *, jpeg_quality: int = 95,
@@ -582,6 +622,7 @@ def process_one(path, rel, outdir, get_undistorter: Callable, *, jpeg_quality: i
         if cancel is not None and cancel.is_set():
             raise _Cancelled()
         t0 = time.perf_counter()
+        _check_inside(dest, outdir)
         try:
             dest.parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:

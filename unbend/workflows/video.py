@@ -54,7 +54,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import UnbendError
-from .batch import TEMP_SUFFIX, OutputError, _file_mode
+from .batch import TEMP_SUFFIX, OutputError, _file_mode, temp_stem
 
 __all__ = ["VideoError", "VideoInterrupted", "VideoReport", "open_source", "correct_video"]
 
@@ -217,7 +217,7 @@ def _open_writer(out: Path, codec: str, fps: float, size, color: bool):
     """``(writer, temporary path)``; :class:`OutputError` if it cannot be opened."""
     import cv2
 
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.stem}.", suffix=TEMP_SUFFIX + out.suffix,
+    fd, tmp = tempfile.mkstemp(prefix=f".{temp_stem(out.stem)}.", suffix=TEMP_SUFFIX + out.suffix,
                                dir=out.parent if str(out.parent) else ".")
     os.close(fd)
     try:
@@ -232,6 +232,141 @@ def _open_writer(out: Path, codec: str, fps: float, size, color: bool):
                           f"{out.suffix} container (the codec may be missing from this OpenCV "
                           f"build or not fit the container; try mp4v with .mp4 or MJPG with .avi)")
     return w, tmp
+
+
+def _clean_stale_temps(out: Path) -> None:
+    """Remove the temporary files a killed run left for this output
+    (``.<stem>.<random>.unbend-tmp<suffix>``, see :func:`_open_writer`)."""
+    d = out.parent if str(out.parent) else Path(".")
+    head, tail = f".{temp_stem(out.stem)}.", TEMP_SUFFIX + out.suffix
+    try:
+        entries = list(os.scandir(d))
+    except OSError:
+        return
+    for e in entries:
+        n = e.name
+        if n.startswith(head) and n.endswith(tail) and "." not in n[len(head):-len(tail)]:
+            log.info("removing %s, left by an earlier run", e.path)
+            _unlink(e.path)
+
+
+def _check_written(tmp, frames: int) -> str | None:
+    """None if the finished file ``tmp`` reads back with all ``frames``, else why not.
+
+    ``cv2.VideoWriter`` reports no write errors (a full disk only logs a
+    warning), so the file is opened again and its last frame read: seeking to
+    it and reading must land exactly after it."""
+    import cv2
+
+    try:
+        size = os.path.getsize(tmp)
+    except OSError as e:
+        return f"cannot read the file back ({e.strerror or e})"
+    cap = cv2.VideoCapture(str(tmp))
+    try:
+        if not cap.isOpened():
+            return f"the finished file ({size} bytes) cannot be opened as a video"
+        cap.set(cv2.CAP_PROP_POS_FRAMES, frames - 1)
+        ok, _ = cap.read()
+        pos = cap.get(cv2.CAP_PROP_POS_FRAMES)
+        if not ok or pos != frames:
+            return (f"the finished file ({size} bytes) does not hold the {frames} frames "
+                    f"written (frame {frames - 1} cannot be read back)")
+    finally:
+        cap.release()
+    return None
+
+
+def container_truncation(path) -> str | None:
+    """Whether a video file ends before its container says it does.
+
+    Walks the top-level structure of RIFF (AVI), Matroska/WebM (EBML) and
+    ISO-BMFF (MP4, MOV) files -- each top-level chunk, element or box
+    declares its size -- and returns a sentence naming the shortfall when one
+    runs past the end of the file, else None (also for other formats, and
+    for sizes the container leaves open).  Reads only the headers.
+    Decoders hide a truncated last frame (MJPG's is filled with grey), so the
+    frame count alone does not reveal it."""
+    try:
+        n = os.path.getsize(path)
+        with open(path, "rb") as f:
+            head = f.read(12)
+            if len(head) < 12:
+                return None
+
+            def walk(pos, read_header):
+                while pos < n:
+                    f.seek(pos)
+                    end = read_header(f.read(16), pos)
+                    if end is None:
+                        return None
+                    if end > n:
+                        return end
+                    pos = end
+                return None
+
+            if head[:4] in (b"RIFF", b"RF64"):
+                kind = "RIFF (AVI)"
+
+                def riff(b, pos):
+                    if len(b) < 8:
+                        return pos + 8
+                    size = int.from_bytes(b[4:8], "little")
+                    if b[:4] == b"RF64" or size == 0xFFFFFFFF:
+                        return None
+                    return pos + 8 + size + (size & 1)
+
+                end = walk(0, riff)
+            elif head[4:8] in (b"ftyp", b"moov", b"mdat", b"free", b"wide", b"skip"):
+                kind = "MP4/MOV"
+
+                def box(b, pos):
+                    if len(b) < 8:
+                        return pos + 8
+                    size = int.from_bytes(b[:4], "big")
+                    if size == 1:
+                        if len(b) < 16:
+                            return pos + 16
+                        size = int.from_bytes(b[8:16], "big")
+                    elif size == 0:
+                        return n   # to the end of the file
+                    return pos + size if size >= 8 else None
+
+                end = walk(0, box)
+            elif head[:4] == b"\x1a\x45\xdf\xa3":
+                kind = "Matroska"
+
+                def vint(b, i, keep_marker):
+                    if i >= len(b) or b[i] == 0:
+                        return None, i
+                    length = 8 - b[i].bit_length() + 1
+                    if i + length > len(b):
+                        return None, i
+                    v = b[i] if keep_marker else b[i] & (0xFF >> length)
+                    unknown = (b[i] & (0xFF >> length)) == (0xFF >> length)
+                    for k in range(1, length):
+                        v = (v << 8) | b[i + k]
+                        unknown = unknown and b[i + k] == 0xFF
+                    return (-1 if unknown and not keep_marker else v), i + length
+
+                def element(b, pos):
+                    _, i = vint(b, 0, True)
+                    size, j = vint(b, i, False)
+                    if size is None:
+                        return pos + len(b) + 1 if len(b) < 16 else None
+                    if size < 0:
+                        return None   # "unknown size" (live streams): cannot tell
+                    return pos + j + size
+
+                end = walk(0, element)
+            else:
+                return None
+    except OSError:
+        return None
+    if end is None:
+        return None
+    return (f"the file is truncated: its {kind} structure runs to byte {end} but the file has "
+            f"{n} bytes, so the frames at its end are missing or damaged")
 
 
 def _unlink(p) -> None:
@@ -532,10 +667,12 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
 
         writer = tmp = None
         if out_path is not None:
+            _clean_stale_temps(out_path)
             writer, tmp = _open_writer(out_path, codec, rep.fps_out, (cw, ch), True)
         total = n_frames if kind == "file" else None
         if max_frames is not None:
             total = min(total, max_frames) if total else max_frames
+        unreadable = None
         try:
             st = _run(cap, undistorter, writer, correct=True, progress=progress, total=total,
                       **common)
@@ -543,6 +680,8 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
             if writer is not None:
                 writer.release()
                 if st is not None and st.written > 0:
+                    unreadable = _check_written(tmp, st.written)
+                if unreadable is None and st is not None and st.written > 0:
                     os.replace(tmp, out_path)
                     rep.output_written = True
                 else:
@@ -560,11 +699,20 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
                                 + f"{st.dropped - st.bad_frames} not decodable)")
         if st.stopped == "end" and n_frames and st.written + st.dropped < n_frames \
                 and kind == "file":
-            rep.warnings.append(f"the container announces {n_frames} frames; {st.written} were "
-                                f"decoded (the count may be an estimate, or the file truncated)")
+            rep.warnings.append(f"{source}: the container announces {n_frames} frames; {st.written} "
+                                f"were decoded (the count may be an estimate, or the file truncated)")
+        if kind == "file":
+            cut = container_truncation(source)
+            if cut is not None:
+                rep.warnings.append(f"{source}: {cut}")
         if st.written == 0 and st.stopped in ("end", "max-frames"):
             rep.stopped = "error"
             rep.message = "no frame could be decoded from the source"
+        if unreadable is not None:
+            rep.stopped = "error"
+            rep.message = (f"writing {out_path} failed: {unreadable} -- the disk may be full or "
+                           f"the codec may have failed; nothing was written (an earlier "
+                           f"{out_path.name}, if any, is untouched)")
         if rep.baseline and rep.baseline["seconds"] > 0 and st.seconds > 0:
             rep.ratio = st.seconds / rep.baseline["seconds"]
         if st.interrupted:

@@ -186,12 +186,42 @@ def test_quick_bench_writes_complete_json(device, tmp_path, capsys):
         F = c["floor"]
         assert F["bytes_moved"] == 2 * c["frame_bytes"] and F["floor_ms"] > 0 and F["copy_check"]
         assert F["gap_kernel_over_floor"] > 0
+        AF = F["arithmetic"]
+        assert AF["ops_per_px"] == AF["coordinates"] + AF["sampling"] and AF["floor_ms"] > 0
+        assert AF["gap_kernel_over_floor"] > 0
         M = c["memory"]
         assert M["unbend_device_bytes"] > 0       # the engine's own figure (info())
         assert M["cv2_maps_per_px"] == {"32f": 8.0, "16s": 6.0}
         G = c["agreement"]
         assert max(G[k]["max_abs"] for k in ("closed_kernel", "lut_kernel", "newton_kernel")) <= 1
     assert math.isfinite(r["wall_s"])
+    assert r["peak"]["ops_per_s"] > 0 and "Arithmetic peak, measured" in text
+
+
+def test_kernel_op_count_follows_the_kernel_shape(device):
+    """The arithmetic-floor count grows with each Newton step, each channel,
+    each radial term and a gain, by the amounts the kernel's expressions
+    give; OpenCV calibrations are not counted."""
+    from unbend.calib.calfile import Calibration
+    from unbend.calib.model import BrownModel, Gain
+    from unbend.host.engine import Undistorter
+
+    size = (64, 48)
+    L = 0.5 * math.hypot(*size)
+
+    def ops(fwd, **kw):
+        return B.kernel_ops_per_pixel(Undistorter(Calibration(size, fwd), device=device, **kw))
+
+    fwd = BrownModel((31.6, 23.7), (0.05 / L ** 2,), (1e-3 / L, -1e-3 / L))
+    o0, o1, o2 = (ops(fwd, refine=r) for r in (0, 1, 2))
+    step = o1["coordinates"] - o0["coordinates"]
+    assert step > 0 and o2["coordinates"] - o1["coordinates"] == step
+    assert o0["sampling"] == o1["sampling"]
+    rgb = ops(fwd, refine=1, channels=3)
+    assert rgb["sampling"] > o1["sampling"] and rgb["coordinates"] == o1["coordinates"]
+    gained = BrownModel(fwd.centre, fwd.radial, fwd.tangential, Gain("conic", {"b": 1.01, "alpha": 0.2}))
+    assert ops(gained, refine=1)["coordinates"] > o1["coordinates"]
+    assert B._brown_ops(3, 2, "none", True) - B._brown_ops(2, 2, "none", True) == 4
 
 
 def test_bench_cli_rejects_bad_options(capsys):

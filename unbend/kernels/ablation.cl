@@ -21,6 +21,7 @@
  *                      of Newton steps per pixel (NEWTON_MAX_ITER + 1 where the
  *                      last step was still above the tolerance).
  *   copy_words         dst = src, 16 bytes per work item: the copy floor.
+ *   fma_peak           float multiply-add throughput: the arithmetic floor.
  *
  * The three methods share one sampler, so their times differ only by how the
  * source position is obtained.  Same pixel convention, geometry, sampling,
@@ -659,4 +660,24 @@ __kernel void copy_words(__global const uint4 *restrict src, __global uint4 *res
     const int i = get_global_id(0);
     if (i < n)
         dst[i] = src[i];
+}
+
+/* ------------------------------------------------------- arithmetic peak */
+
+/* The device's float throughput: 8 independent float8 multiply-add chains
+ * per work item, ITERS iterations (a = a * m + c: 2 operations per lane,
+ * 128 per iteration), so the compiler can neither fold nor serialise them.
+ * One result per work item is stored so nothing is dead code. */
+__kernel void fma_peak(__global float *restrict out, const float m, const float c,
+                       const int iters)
+{
+    const float s = (float)get_global_id(0) * 1e-7f;
+    float8 a0 = s + 0.1f, a1 = s + 0.2f, a2 = s + 0.3f, a3 = s + 0.4f;
+    float8 a4 = s + 0.5f, a5 = s + 0.6f, a6 = s + 0.7f, a7 = s + 0.8f;
+    for (int i = 0; i < iters; ++i) {
+        a0 = a0 * m + c; a1 = a1 * m + c; a2 = a2 * m + c; a3 = a3 * m + c;
+        a4 = a4 * m + c; a5 = a5 * m + c; a6 = a6 * m + c; a7 = a7 * m + c;
+    }
+    const float8 t = (a0 + a1) + (a2 + a3) + (a4 + a5) + (a6 + a7);
+    out[get_global_id(0)] = t.s0 + t.s1 + t.s2 + t.s3 + t.s4 + t.s5 + t.s6 + t.s7;
 }

@@ -401,6 +401,91 @@ class CopyFloor:
         return bool(np.array_equal(a, b))
 
 
+class PeakRate:
+    """The device's float multiply-add throughput (``fma_peak`` in
+    ablation.cl): operations per second, each multiply and each add one
+    operation, best of ``rounds`` launches of ``items`` work items."""
+
+    ITERS = 512
+    OPS_PER_ITER = 8 * 8 * 2     # 8 chains x 8 lanes x (multiply + add)
+
+    def __init__(self, queue, items: int = 1 << 15):
+        from ..host.cache import get_program, kernel_source
+        from ..host.context import import_cl
+
+        cl = import_cl()
+        self._cl = cl
+        self.queue = queue
+        self.items = int(items)
+        self.out_g = cl.Buffer(queue.context, cl.mem_flags.WRITE_ONLY, 4 * self.items)
+        prg = get_program(queue.context, kernel_source("ablation.cl"), [])
+        self._knl = cl.Kernel(prg, "fma_peak")
+        self._knl.set_args(self.out_g, np.float32(0.999), np.float32(1e-3), np.int32(self.ITERS))
+
+    def measure(self, rounds: int = 5) -> dict:
+        best = None
+        for _ in range(rounds + 1):          # the first launch warms up
+            ev = self._cl.enqueue_nd_range_kernel(self.queue, self._knl, (self.items,),
+                                                  (LOCAL_X,))
+            ev.wait()
+            t = _ev_seconds(ev)
+            best = t if best is None or t < best else best
+        ops = self.items * self.ITERS * self.OPS_PER_ITER
+        return {"ops_per_s": ops / best, "gops": ops / best / 1e9, "seconds": best,
+                "kernel": "fma_peak (ablation.cl): 8 float8 multiply-add chains per work item"}
+
+
+def _brown_ops(nr: int, nt: int, gain: str, jac: bool) -> int:
+    """Lane operations of ``brown_eval`` (undistort.cl) for one point."""
+    ops = 3                                              # r2 = x*x + y*y
+    if nr > 0:
+        ops += 2 * (nr - 1) + 1 + 2                      # Horner, * r2; dx, dy = x gR, y gR
+        if jac:
+            ops += 2 * (nr - 1) + 1                      # dR Horner; g2dR
+            ops += 4 + 3 + 3 + 4                         # axx, axy, ayx, ayy
+        if gain in ("conic", "sine"):
+            ops += 16 + (8 if jac else 0)                # direction, cos/sin t, f (+ df, dfx, dfy)
+        elif gain in ("zero-order", "first-order"):
+            ops += 12 + (8 if jac else 0)                # atan2 (one op here), wrap, f (+ df ...)
+        if gain != "none":
+            ops += 1 + (6 if jac else 0)                 # gR = g R (+ R dgx terms)
+    if nt >= 2:
+        ops += 6 + 5 + 2                                 # tx, ty (x*x, y*y shared), dx += tx
+        if nt > 2:
+            ops += 2 * (nt - 3) + 2 + 2                  # S Horner, 1 + acc r2, tx S, ty S
+        if jac:
+            ops += 3 + 4 + 1 + 1 + 4                     # cross, axx, axy, ayx, ayy
+            if nt > 2:
+                ops += 2 * (nt - 3) + 12                 # dS Horner, the 2 t dS terms, * S
+    return ops
+
+
+def kernel_ops_per_pixel(und) -> dict:
+    """Arithmetic operations per output pixel of the engine's kernel, counted
+    from undistort.cl's expressions (each add, multiply, divide, compare,
+    select and conversion one lane operation; square roots and atan2 one
+    each, so the count is a lower bound; per-row scalar work left out).
+    Brown calibrations only (None for OpenCV ones)."""
+    if und.inverse is None:
+        return None
+    inv, fwd = und.inverse, und.forward
+    coords = 3 + 2                                      # ax = u - CXI - CXF; tx, + DCX
+    coords += _brown_ops(len(inv.radial), len(inv.tangential), inv.gain.kind, False)
+    step = 2 + _brown_ops(len(fwd.radial), len(fwd.tangential), fwd.gain.kind, True)
+    step += 2 + 4 + 5 + 5                               # e += d; 1/det; dx, dy updates
+    coords += und.refine * step
+    coords += 2 + (2 if und.scale != 1.0 else 0)       # LEN * d (+ ax * SM1)
+    sample = 11                                         # interior test (4 compares, 3 ands, converts)
+    sample += 12 + 7                                    # floor, weights; tap indices
+    per_channel = 9 + (5 if und.dtype.kind != "f" else 0)   # 3 lerps (+ round, saturate, convert)
+    unpack = 3 * 4 * und.channels if und.dtype == np.uint8 else 4 * und.channels
+    total = coords + sample + unpack + per_channel * und.channels
+    return {"ops_per_px": int(total), "coordinates": int(coords), "refine": int(und.refine),
+            "sampling": int(sample + unpack + per_channel * und.channels),
+            "method": "counted from undistort.cl's expressions (kernel_ops_per_pixel); "
+                      "a lower bound"}
+
+
 # ------------------------------------------------------------------ parsing
 def _parse_size(text: str):
     try:
@@ -667,10 +752,15 @@ def run_bench(sizes=None, cases=None, repeats: int | None = None, warmup: int | 
             "ratio": "baseline median time / unbend median time (> 1: unbend is faster)",
             "floor": "bytes moved (read the source frame + write the destination frame) at the "
                      "best measured copy bandwidth of a frame of that size",
+            "arithmetic_floor": "the kernel's lane operations per pixel (kernel_ops_per_pixel, "
+                                "counted from undistort.cl, a lower bound) x pixels at the "
+                                "measured multiply-add peak (PeakRate)",
         },
         "sizes": [],
         "cases": [],
     }
+    say("arithmetic peak")
+    report["peak"] = PeakRate(queue).measure()
     for (w, h), size_cases in plan:
         size = (w, h)
         npx = w * h
@@ -828,6 +918,12 @@ def run_bench(sizes=None, cases=None, repeats: int | None = None, warmup: int | 
                 "gap_newton_over_floor": med("newton_kernel") / best if best else None,
                 "copy_check": floor.check(),
             }
+            ops = kernel_ops_per_pixel(und)
+            if ops is not None:
+                arith_ms = npx * ops["ops_per_px"] / report["peak"]["ops_per_s"] * 1e3
+                floor_rec["arithmetic"] = dict(
+                    ops, floor_ms=arith_ms,
+                    gap_kernel_over_floor=med("unbend_kernel") / arith_ms if arith_ms else None)
             info = und.info()
             memory = {
                 "unbend_device_bytes": int(info.get("memory_bytes", 0)),
@@ -890,6 +986,9 @@ def format_markdown(report: dict) -> str:
         "**median [IQR] ms**; bilinear, border constant 0, framing same.",
         "",
     ]
+    if report.get("peak"):
+        lines += [f"Arithmetic peak, measured: {report['peak']['gops']:.1f} G lane operations/s "
+                  f"({report['peak']['kernel']}).", ""]
     for s in report["sizes"]:
         ln = s["lens"]
         lines.append(f"Lens {s['size'][0]}x{s['size'][1]}: R3P2 forward, corner displacement up to "
@@ -922,16 +1021,22 @@ def format_markdown(report: dict) -> str:
     lines += ["", "## Floor and memory", "",
               "| size | case | bytes moved (MiB) | floor ms (from) "
               "| copy GB/s: CL kernel / CL buffer / numpy "
-              "| kernel / floor | e2e / floor | unbend device MiB | cv2 32F maps MiB | cv2 16SC2+16UC1 MiB |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              "| kernel / floor | e2e / floor "
+              "| arithmetic: ops/px / floor ms / kernel over it "
+              "| unbend device MiB | cv2 32F maps MiB | cv2 16SC2+16UC1 MiB |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in report["cases"]:
         F, M = c["floor"], c["memory"]
         bw = F["bandwidth_gb_s"]
         bws = " / ".join("-" if bw.get(k) is None else f"{bw[k]:.1f}"
                          for k in ("cl_copy_kernel", "cl_copy_buffer", "numpy_copy"))
         fl = "-" if F["floor_ms"] is None else f"{F['floor_ms']:.2f} ({F['floor_from']})"
+        A = F.get("arithmetic") or {}
+        af = "-" if not A else (f"{A['ops_per_px']} / {A['floor_ms']:.2f} / "
+                                f"{_x(A['gap_kernel_over_floor'])}")
         lines.append(f"| {c['size'][0]}x{c['size'][1]} | {c['case']} | {_mib(F['bytes_moved'])} | {fl} "
                      f"| {bws} | {_x(F['gap_kernel_over_floor'])} | {_x(F['gap_e2e_over_floor'])} "
+                     f"| {af} "
                      f"| {_mib(M['unbend_device_bytes'])} | {_mib(M['cv2_maps_32f_bytes'])} "
                      f"| {_mib(M['cv2_maps_16s_bytes'])} |")
     lines += ["", "## §5.1 methods side by side: kernel-only time (median [IQR] ms) and "

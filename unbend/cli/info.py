@@ -21,6 +21,10 @@ def run(args) -> int:
         return 0
     print(f"unbend {__version__}")
     for d in devices:
+        if not d.get("device"):   # a platform that lists no usable device
+            print(f"  [{d['index']}] {d['platform']}: {d.get('error') or 'no usable device'} "
+                  f"(its driver found no device; check the driver installation)")
+            continue
         print(f"  [{d['index']}] {d['platform']} / {d['device']} ({d['type']}, {d['version']}, "
               f"{d['compute_units']} CUs, {d['global_mem_bytes'] // 2**20} MiB)")
     return 0

@@ -81,6 +81,12 @@ def run_demo(views: int = 10, device=None, seed: int = 7, size=DEMO_SIZE, repeat
     from ..calib.synthetic import random_views, render_chessboard_view
 
     say = progress or (lambda msg: None)
+    # the engine needs OpenCL: find the device first, so that a machine without a
+    # platform hears so at once (NoPlatformError with the install hint), not after
+    # rendering and calibrating
+    from ..host.context import select_device
+
+    device = select_device(device)
     rng = np.random.default_rng(seed)
     truth = demo_lens(size)
     t0 = time.perf_counter()

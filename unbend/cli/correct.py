@@ -114,8 +114,15 @@ def run(args) -> int:
     if args.json:
         print_json(rep.to_dict())
     else:
+        first: dict = {}   # a long reason (a build log) is printed once, then referred to
         for r in rep.failed:
-            print(f"{r.path}: {r.reason}", file=sys.stderr)
+            reason = r.reason or ""
+            if "\n" in reason and reason in first:
+                print(f"{r.path}: {reason.splitlines()[0]} (the same error as for "
+                      f"{first[reason]}, above)", file=sys.stderr)
+                continue
+            first.setdefault(reason, r.path)
+            print(f"{r.path}: {reason}", file=sys.stderr)
         if not args.quiet:
             parts = [f"corrected {len(rep.ok)}"]
             if rep.skipped:

@@ -15,6 +15,12 @@ from .context import import_cl
 
 __all__ = ["get_program", "kernel_source", "clear"]
 
+#: what to try after a failed build (the end of its OpenCLError)
+BUILD_HINT = ("-- this device's OpenCL compiler rejected the kernel (log above): try another "
+              "device (--device, PYOPENCL_CTX; `unbend info` lists them) or update its driver; "
+              "PYOPENCL_NO_CACHE=1 rules out a stale binary cache; if it persists, report it "
+              "with this log")
+
 _lock = threading.Lock()
 _programs: dict = {}
 _sources: dict = {}
@@ -47,7 +53,7 @@ def get_program(context, source: str, options=()):
         except cl.Error as e:
             raise OpenCLError(f"OpenCL program build failed on "
                               f"{context.devices[0].name.strip()!r} with options "
-                              f"{' '.join(opts) or '(none)'}:\n{e}") from None
+                              f"{' '.join(opts) or '(none)'}:\n{e}\n{BUILD_HINT}") from None
         _programs[key] = prg
         return prg
 

@@ -313,8 +313,26 @@ class Undistorter:
         try:
             return cl.Buffer(self.context, flags, nbytes)
         except (cl.LogicError, cl.MemoryError, cl.RuntimeError) as e:
-            raise OpenCLError(f"{self._memory_message(nbytes, 'one buffer of')} "
-                              f"[{type(e).__name__}: {e}]") from None
+            raise self._cl_failure(e, nbytes) from None
+
+    _EXHAUSTED = ("MEM_OBJECT_ALLOCATION_FAILURE", "OUT_OF_RESOURCES", "OUT_OF_HOST_MEMORY")
+
+    def _exhausted(self, e) -> bool:
+        return isinstance(e, self._cl.MemoryError) or any(k in str(e) for k in self._EXHAUSTED)
+
+    def _cl_failure(self, e, nbytes: int) -> OpenCLError:
+        """The :class:`OpenCLError` for a refused allocation (or an enqueue that
+        failed allocating): the device's limits, and -- when its memory is used
+        up rather than one buffer too large -- that other live engines and
+        buffers hold it."""
+        msg = f"{self._memory_message(nbytes, 'one buffer of')} [{type(e).__name__}: {e}]"
+        if self._exhausted(e):
+            msg = (f"{self.device.name.strip()}: device memory exhausted: could not allocate "
+                   f"{nbytes} bytes; the engines and buffers still alive in this process hold "
+                   f"the rest (each engine keeps 2 frames on the device, see "
+                   f"info()['memory_bytes']) -- release the engines you no longer need (del), "
+                   f"use fewer at once, or choose a device with more memory. " + msg)
+        return OpenCLError(msg)
 
     # ------------------------------------------------------------ compile
     def _geometry_defines(self) -> dict:
@@ -411,15 +429,25 @@ class Undistorter:
         map_x = np.empty((h, w), np.float32)
         map_y = np.empty((h, w), np.float32)
         mx_g = self._buffer(mf.WRITE_ONLY, map_x.nbytes)
-        my_g = self._buffer(mf.WRITE_ONLY, map_y.nbytes)
-        with self._lock:
-            knl.set_args(mx_g, my_g, np.int32(w), np.int32(h))
-            cl.enqueue_nd_range_kernel(self.queue, knl, *self._launch_size())
-            cl.enqueue_copy(self.queue, map_x, mx_g)
-            cl.enqueue_copy(self.queue, map_y, my_g)
-            self.queue.finish()
-        mx_g.release()
-        my_g.release()
+        try:
+            my_g = self._buffer(mf.WRITE_ONLY, map_y.nbytes)
+        except OpenCLError:
+            mx_g.release()
+            raise
+        try:
+            with self._lock:
+                knl.set_args(mx_g, my_g, np.int32(w), np.int32(h))
+                cl.enqueue_nd_range_kernel(self.queue, knl, *self._launch_size())
+                cl.enqueue_copy(self.queue, map_x, mx_g)
+                cl.enqueue_copy(self.queue, map_y, my_g)
+                self.queue.finish()
+        except cl.Error as e:
+            if self._exhausted(e):
+                raise self._cl_failure(e, map_x.nbytes) from None
+            raise
+        finally:
+            mx_g.release()
+            my_g.release()
         return map_x, map_y
 
     def _launch_size(self):
@@ -480,7 +508,11 @@ class Undistorter:
             flags_in |= mf.ALLOC_HOST_PTR
             flags_out |= mf.ALLOC_HOST_PTR
         src_g = self._buffer(flags_in, nbytes)
-        dst_g = self._buffer(flags_out, nbytes)
+        try:
+            dst_g = self._buffer(flags_out, nbytes)
+        except OpenCLError:
+            src_g.release()   # not held until the error is collected
+            raise
         self._knl.set_args(src_g, dst_g, np.int32(w), np.int32(h),
                            np.int32(BORDERS[self.border]), np.float32(self.border_value))
         self._buffers = (src_g, dst_g)
@@ -502,38 +534,48 @@ class Undistorter:
         else:
             out = np.empty(image.shape, self.dtype)
         cl = self._cl
-        w, h = self.size
-        gsize, lsize = self._launch_size()
         with self._lock:
             if self._buffers is None:
                 self._alloc()
-            src_g, dst_g = self._buffers
-            q = self.queue
-            if self.zero_copy:
-                m, _ = cl.enqueue_map_buffer(q, src_g, cl.map_flags.WRITE_INVALIDATE_REGION, 0,
-                                             image.shape, self.dtype)
-                try:
-                    np.copyto(m, image)
-                finally:
-                    m.base.release(q)
-            else:
-                cl.enqueue_copy(q, src_g, np.ascontiguousarray(image))
-            self.last_event = cl.enqueue_nd_range_kernel(q, self._knl, gsize, lsize)
-            if self.zero_copy:
-                m, _ = cl.enqueue_map_buffer(q, dst_g, cl.map_flags.READ, 0, image.shape,
-                                             self.dtype, wait_for=[self.last_event])
-                try:
-                    np.copyto(out, m)
-                finally:
-                    m.base.release(q)
-            elif out.flags.c_contiguous:
-                cl.enqueue_copy(q, out, dst_g)
-            else:
-                tmp = np.empty(image.shape, self.dtype)
-                cl.enqueue_copy(q, tmp, dst_g)
-                np.copyto(out, tmp)
-            q.finish()
+            try:
+                self._enqueue(image, out)
+            except cl.Error as e:
+                # a device that allocates lazily fails here, at the first use of a buffer
+                if self._exhausted(e):
+                    raise self._cl_failure(e, self._frame_bytes()) from None
+                raise
         return out
+
+    def _enqueue(self, image, out) -> None:
+        """Copy in, launch, copy out (under the lock, buffers allocated)."""
+        cl = self._cl
+        gsize, lsize = self._launch_size()
+        src_g, dst_g = self._buffers
+        q = self.queue
+        if self.zero_copy:
+            m, _ = cl.enqueue_map_buffer(q, src_g, cl.map_flags.WRITE_INVALIDATE_REGION, 0,
+                                         image.shape, self.dtype)
+            try:
+                np.copyto(m, image)
+            finally:
+                m.base.release(q)
+        else:
+            cl.enqueue_copy(q, src_g, np.ascontiguousarray(image))
+        self.last_event = cl.enqueue_nd_range_kernel(q, self._knl, gsize, lsize)
+        if self.zero_copy:
+            m, _ = cl.enqueue_map_buffer(q, dst_g, cl.map_flags.READ, 0, image.shape,
+                                         self.dtype, wait_for=[self.last_event])
+            try:
+                np.copyto(out, m)
+            finally:
+                m.base.release(q)
+        elif out.flags.c_contiguous:
+            cl.enqueue_copy(q, out, dst_g)
+        else:
+            tmp = np.empty(image.shape, self.dtype)
+            cl.enqueue_copy(q, tmp, dst_g)
+            np.copyto(out, tmp)
+        q.finish()
 
     # ----------------------------------------------------------------- info
     def info(self) -> dict:

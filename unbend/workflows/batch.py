@@ -58,6 +58,7 @@ __all__ = [
     "plan_outputs",
     "check_output_dir",
     "clean_stale_temps",
+    "clean_stale_probes",
     "read_image",
     "encode_image",
     "atomic_write_bytes",
@@ -337,6 +338,10 @@ def plan_outputs(pairs: Sequence, outdir) -> list:
     return out
 
 
+#: :func:`check_output_dir`'s probe files are ``.unbend-probe.<random>.unbend-tmp``
+_PROBE_PREFIX = ".unbend-probe."
+
+
 def check_output_dir(outdir) -> Path:
     """Create ``outdir`` if needed and prove it writable by creating and
     removing a temporary file in it; :class:`OutputError` otherwise."""
@@ -350,12 +355,34 @@ def check_output_dir(outdir) -> Path:
     if not d.is_dir():
         raise OutputError(f"{d}: output directory: not a directory")
     try:
-        fd, probe = tempfile.mkstemp(prefix=".unbend-probe.", suffix=TEMP_SUFFIX, dir=d)
+        fd, probe = tempfile.mkstemp(prefix=_PROBE_PREFIX, suffix=TEMP_SUFFIX, dir=d)
     except OSError as e:
         raise OutputError(f"{d}: cannot write to the output directory: {e.strerror or e}") from None
     os.close(fd)
-    os.unlink(probe)
+    try:
+        os.unlink(probe)
+    except FileNotFoundError:   # removed by a concurrent run's clean-up
+        pass
     return d
+
+
+def clean_stale_probes(outdir) -> list:
+    """Delete the probe files (``.unbend-probe.<random>.unbend-tmp``, see
+    :func:`check_output_dir`) a run killed while probing left in ``outdir``.
+    Returns the paths removed."""
+    removed = []
+    try:
+        entries = list(os.scandir(outdir))
+    except OSError:
+        return removed
+    for e in entries:
+        if e.name.startswith(_PROBE_PREFIX) and e.name.endswith(TEMP_SUFFIX):
+            try:
+                os.unlink(e.path)
+                removed.append(e.path)
+            except OSError:
+                pass
+    return removed
 
 
 #: the longest final name kept whole in a temporary name (file names are at
@@ -702,7 +729,7 @@ def correct_files(inputs, calibration, outdir, *, framing: str = "same", border:
         get_undistorter = UndistorterCache(calibration, framing=framing, border=border,
                                            border_value=border_value, refine=refine, device=dev)
     outdir = check_output_dir(outdir)
-    removed = clean_stale_temps(d for _, d in plan)
+    removed = clean_stale_temps(d for _, d in plan) + clean_stale_probes(outdir)
     if removed:
         log.info("removed %d temporary file(s) left by an earlier run", len(removed))
     protect = frozenset(os.path.realpath(p) for p, _ in plan)

@@ -166,6 +166,9 @@ def open_source(source, read_timeout: float | None = 10.0):
         hint = {"camera": "no such camera, or it is busy",
                 "url": "unreachable, refused, or a format FFmpeg cannot read",
                 "file": "not a video, or a codec this OpenCV build cannot decode"}[kind]
+        cut = container_truncation(s) if kind == "file" else None
+        if cut is not None:   # e.g. an MP4 cut off before its index (moov) was written
+            hint = cut + "; a recording cut off this way has no index to play it from"
         raise VideoError(f"{what}: cannot open as a video source ({hint})")
     return cap, kind
 

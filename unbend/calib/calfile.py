@@ -198,6 +198,44 @@ class Calibration:
             self._checked[framing] = scale
         return scale
 
+    def rescaled(self, size) -> "Calibration":
+        """This calibration for images of ``size`` ``(W, H)`` resampled from
+        ``image_size`` by one factor ``s = W / image_size[0]`` (the same
+        lens, e.g. a video recorded at a lower resolution): see
+        :meth:`BrownModel.rescaled` / :meth:`OpenCVModel.rescaled`.
+
+        The height must match ``s`` to within one pixel
+        (``|H - s * image_size[1]| <= 1``): a different aspect ratio is a
+        crop or an anamorphic resample, which no isotropic rescale
+        describes -- :class:`CalibrationError` saying so.  A stored inverse is
+        kept for ``same`` framing (rescaled the same way); for ``fit`` and
+        ``fill`` it is dropped and refitted on use.  The fit statistics (in
+        the old pixels) move to ``fit["rescaled_from"]``.
+        """
+        from .._validate import image_size as check_size
+
+        src = self.source or "<calibration>"
+        w, h = check_size(size, "size")
+        w0, h0 = self.image_size
+        if (w, h) == (w0, h0):
+            return self
+        s = w / w0
+        if not abs(h - s * h0) <= 1.0:
+            raise CalibrationError(
+                f"{src}: calibrated for {w0}x{h0}, images are {w}x{h}: not the same aspect ratio "
+                f"(x{s:.6g} across, x{h / h0:.6g} down), so the calibration cannot be rescaled; "
+                f"the images are cropped or resampled unevenly -- recalibrate at {w}x{h}")
+        fit = {"rescaled_from": {"image_size": [w0, h0], "scale": s, "fit": _jsonable(self.fit)}}
+        if self.opencv is not None:
+            ocv = self.opencv.rescaled(s)
+            return Calibration((w, h), ocv, None, dict(self.domain), fit, self.source,
+                               dict(self.extra), ocv)
+        inverse, domain = None, {"framing": "same", "scale": 1.0}
+        if self.inverse is not None and self.domain.get("framing") == "same":
+            inverse, domain = self.inverse.rescaled(s), dict(self.domain)
+        return Calibration((w, h), self.forward.rescaled(s), inverse, domain, fit, self.source,
+                           dict(self.extra))
+
     def to_dict(self) -> dict:
         out: dict = _jsonable(dict(self.extra))
         out["format"] = FORMAT

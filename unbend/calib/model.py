@@ -276,6 +276,24 @@ class BrownModel:
         tang = tuple(p * L if j < 2 else p * L ** (2 * (j - 1)) for j, p in enumerate(self.tangential))
         return BrownModel((0.0, 0.0), rad, tang, self.gain)
 
+    def rescaled(self, s: float) -> "BrownModel":
+        """The same lens for images resampled by ``s`` (e.g. 0.5 for half the
+        width and height), in the pixel convention (pixel centres at integer
+        coordinates): a position x becomes ``(x + 0.5) s - 0.5``.
+
+        The displacement scales with the image, so ``K_i' = K_i s^-2i``,
+        ``P1' = P1 / s``, ``P2' = P2 / s``, ``P_j' = P_j s^-2(j-2)`` for
+        ``j >= 3``; the angular gain depends on the angle only and is kept.
+        """
+        s = finite_float(s, "scale")
+        if not s > 0:
+            fail("scale", "a positive factor", s)
+        t = 0.5 * s - 0.5
+        c = (self.centre[0] * s + t, self.centre[1] * s + t)
+        rad = tuple(k * s ** (-2 * (i + 1)) for i, k in enumerate(self.radial))
+        tang = tuple(p / s if j < 2 else p * s ** (-2 * (j - 1)) for j, p in enumerate(self.tangential))
+        return BrownModel(c, rad, tang, self.gain)
+
     def to_dict(self) -> dict:
         return {
             "centre": [float(self.centre[0]), float(self.centre[1])],

@@ -243,6 +243,24 @@ class OpenCVModel:
     def with_new_camera_matrix(self, new_K) -> "OpenCVModel":
         return OpenCVModel(self._K, self._dist, new_K)
 
+    def rescaled(self, s: float) -> "OpenCVModel":
+        """The same camera for images resampled by ``s``: focal lengths times
+        ``s``, principal points ``(c + 0.5) s - 0.5`` (pixel centres at
+        integer coordinates); the distortion coefficients are dimensionless
+        and stay."""
+        s = float(s)
+
+        def scale(K):
+            K = np.array(K, dtype=np.float64)
+            K[0, 0] *= s
+            K[1, 1] *= s
+            K[0, 1] *= s
+            K[0, 2] = (K[0, 2] + 0.5) * s - 0.5
+            K[1, 2] = (K[1, 2] + 0.5) * s - 0.5
+            return K
+
+        return OpenCVModel(scale(self._K), self._dist, scale(self._new_K))
+
     def __eq__(self, other):
         if not isinstance(other, OpenCVModel):
             return NotImplemented

@@ -146,6 +146,31 @@ NO_PYOPENCL = "import sys\nsys.modules['pyopencl'] = None"
 SLOW_FSYNC = ("import os, time\n_fsync = os.fsync\n"
               "def _slow(fd):\n    time.sleep(0.04)\n    return _fsync(fd)\nos.fsync = _slow")
 
+#: a shim that makes every engine call take 25 ms more and print
+#: ``unbend-test: frame N`` to stderr after it, so a test can signal a video
+#: run at a known frame
+SLOW_FRAMES = ("import sys, time, itertools\nfrom unbend.host.engine import Undistorter as _U\n"
+               "_call, _n = _U.__call__, itertools.count(1)\n"
+               "def _slow(self, *a, **k):\n    r = _call(self, *a, **k)\n    time.sleep(0.025)\n"
+               "    print('unbend-test: frame', next(_n), file=sys.stderr, flush=True)\n"
+               "    return r\n_U.__call__ = _slow")
+
+
+def file_size_limit(nbytes: int, before: str = "") -> str:
+    """A shim that makes the process unable to grow any file past ``nbytes``
+    (``RLIMIT_FSIZE``; writes beyond fail with EFBIG, SIGXFSZ ignored): a full
+    disk as native code (FFmpeg inside ``cv2.VideoWriter``) meets it.
+    ``before="module:function"``: only from the first call of that function on
+    (so kernel caches written earlier are not affected)."""
+    limit = ("import resource, signal\nsignal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+             f"resource.setrlimit(resource.RLIMIT_FSIZE, ({int(nbytes)}, {int(nbytes)}))")
+    if not before:
+        return limit
+    mod, fn = before.split(":")
+    body = "\n".join("    " + line for line in limit.splitlines())
+    return (f"import importlib\n_m = importlib.import_module({mod!r})\n_f = _m.{fn}\n"
+            f"def _limited(*a, **k):\n{body}\n    return _f(*a, **k)\n_m.{fn} = _limited")
+
 
 # ------------------------------------------------------------------ faults
 class FullDisk:

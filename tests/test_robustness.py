@@ -224,7 +224,7 @@ def test_accepted_extreme_files_never_put_unvalidated_values_in_kernels(
     tally("calibration extremes", tried=1, built=1)
 
 
-def test_audit_saw_options(audit):
+def test_audit_saw_options(device, audit):
     """(Runs after the property test: the audit did inspect build options.)"""
     if audit.options == 0:
         pytest.skip("no device: nothing was built")

@@ -109,3 +109,49 @@ def test_opencv_calibration_rescales_like_its_camera_matrix():
     cal = calibration_from_dict(doc)
     half = cal.rescaled((320, 240))
     assert half.opencv == r and half.forward is half.opencv and half.inverse is None
+
+
+def test_batch_and_video_rescale_through_the_cli(tmp_path, device):
+    """`unbend correct --rescale`: half-size images are corrected like the
+    engine built from the rescaled calibration; without the flag they fail
+    with a message naming --rescale; another aspect ratio fails by name.
+    `unbend video --rescale` likewise."""
+
+    import cv2
+
+    from unbend.calib.calfile import save_calibration
+    from unbend.cli.main import main
+    from unbend.host.engine import Undistorter
+
+    cal = Calibration((W0, H0), lens())
+    cp = tmp_path / "cal.json"
+    save_calibration(cal, cp)
+    src = tmp_path / "in"
+    src.mkdir()
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (240, 320, 3)).astype(np.uint8), (0, 0), 1.5)
+    cv2.imwrite(str(src / "half.png"), img)
+    cv2.imwrite(str(src / "square.png"), img[:, :240])
+    out = tmp_path / "out"
+    rc = main(["correct", str(src), "-c", str(cp), "-o", str(out), "--device", device, "-q"])
+    assert rc == 1 and not (out / "half.png").exists()
+    rc = main(["correct", str(src), "-c", str(cp), "-o", str(out), "--device", device, "-q",
+               "--rescale", "--json"])
+    assert rc == 1                                   # square.png: another aspect ratio
+    got = cv2.imread(str(out / "half.png"), cv2.IMREAD_UNCHANGED)
+    want = Undistorter(load_calibration(cp).rescaled((320, 240)), channels=3, device=device)(img)
+    assert np.array_equal(got, want)
+    assert not (out / "square.png").exists()
+
+    clip = tmp_path / "clip.avi"
+    vw = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (320, 240), True)
+    for _ in range(3):
+        vw.write(img)
+    vw.release()
+    assert main(["video", str(clip), "-c", str(cp), "--device", device, "-q"]) == 2
+    assert main(["video", str(clip), "-c", str(cp), "--device", device, "-q", "--rescale",
+                 "-o", str(tmp_path / "o.avi"), "--codec", "MJPG"]) == 0
+    cap = cv2.VideoCapture(str(tmp_path / "o.avi"))
+    ok, frame = cap.read()
+    cap.release()
+    assert ok and frame.shape == (240, 320, 3)

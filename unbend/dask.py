@@ -353,7 +353,7 @@ def correct_files(inputs, calibration, outdir, *, client=None, address: str | No
                   refine="auto", skip_existing: bool = False, jpeg_quality: int = 95,
                   recursive: bool = False, progress: Callable | None = None, device=None,
                   durable: bool = True, cancel: threading.Event | None = None,
-                  worker_timeout: float = 60.0) -> DaskBatchReport:
+                  worker_timeout: float = 60.0, rescale: bool = False) -> DaskBatchReport:
     """Correct many image files into ``outdir`` on Dask workers.
 
     Same inputs, options, checks and outcome as
@@ -424,7 +424,7 @@ def correct_files(inputs, calibration, outdir, *, client=None, address: str | No
     cal = calibration if isinstance(calibration, Calibration) else load_calibration(calibration)
     source = _EngineSource(cal.to_dict(), cal.source,
                            {"framing": framing, "border": border, "border_value": border_value,
-                            "refine": refine}, device)
+                            "refine": refine, "rescale": bool(rescale)}, device)
     outdir = check_output_dir(outdir)
     removed = clean_stale_temps(d for _, d in plan)
     if removed:

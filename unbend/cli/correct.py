@@ -58,6 +58,9 @@ def add_parser(sub, verb):
                    help="Newton steps after the closed-form inverse (default auto: the fewest "
                         "within 0.01 px)")
     add_device_option(p)
+    p.add_argument("--rescale", action="store_true",
+                   help="correct images of another size than the calibration's, with its aspect "
+                        "ratio, by rescaling the calibration to them (e.g. 1920x1080 -> 1280x720)")
     p.add_argument("-r", "--recursive", action="store_true", help="descend into directories")
     p.add_argument("-j", "--jobs", type=_positive_int, default=None, metavar="N",
                    help="decode/encode threads (default: the CPU count)")
@@ -94,7 +97,7 @@ def run(args) -> int:
     common = dict(framing=args.framing, border=args.border, border_value=args.border_value,
                   refine=args.refine, skip_existing=args.skip_existing,
                   jpeg_quality=args.jpeg_quality, recursive=args.recursive, progress=progress,
-                  device=args.device)
+                  device=args.device, rescale=args.rescale)
     try:
         if args.dask is not None:
             from ..dask import DEFAULT_CHUNK_SIZE, correct_files as dask_correct_files

@@ -53,6 +53,9 @@ def add_parser(sub, verb):
     p.add_argument("--refine", type=_refine, default="auto", metavar="auto|0|1|2",
                    help="Newton steps after the closed-form inverse (default auto)")
     add_device_option(p)
+    p.add_argument("--rescale", action="store_true",
+                   help="frames of another size than the calibration's, with its aspect ratio: "
+                        "rescale the calibration to them")
     p.add_argument("--max-frames", type=_positive_int, default=None, metavar="N",
                    help="stop after N frames")
     p.add_argument("--read-timeout", type=_seconds, default=10.0, metavar="S",
@@ -88,7 +91,7 @@ def run(args) -> int:
                                 border_value=args.border_value, refine=args.refine,
                                 device=args.device, max_frames=args.max_frames,
                                 read_timeout=args.read_timeout or None, baseline=args.baseline,
-                                progress=progress)
+                                progress=progress, rescale=args.rescale)
         except ValueError as e:   # an option the engine or the workflow rejects: usage
             if isinstance(e, UnbendError):
                 raise

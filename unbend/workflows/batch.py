@@ -204,12 +204,15 @@ class UndistorterCache:
     """
 
     def __init__(self, calibration, *, framing: str = "same", border: str = "constant",
-                 border_value: float = 0.0, refine="auto", device=None):
+                 border_value: float = 0.0, refine="auto", device=None, rescale: bool = False):
         from ..calib.calfile import Calibration, load_calibration
 
         if not isinstance(calibration, Calibration):
             calibration = load_calibration(calibration)
         self.calibration = calibration
+        #: images of another size with the calibration's aspect ratio get the
+        #: calibration rescaled to them (Calibration.rescaled) instead of an error
+        self.rescale = bool(rescale)
         self.options = {"framing": framing, "border": border, "border_value": border_value,
                         "refine": refine}
         self.device = device
@@ -222,10 +225,36 @@ class UndistorterCache:
     def _init_state(self):
         self._lock = threading.Lock()
         self._entries: dict = {}   # key -> [lock, engine or None, exception or None]
+        self._rescaled: dict = {}  # size -> Calibration (rescale=True)
+
+    def calibration_for(self, size):
+        """The calibration images of ``size`` are corrected with: the
+        calibration itself, or (``rescale``) rescaled to ``size``;
+        :class:`ImageError` when neither applies."""
+        w, h = (int(v) for v in size)
+        cw, ch = self.calibration.image_size
+        if (w, h) == (cw, ch):
+            return self.calibration
+        if not self.rescale:
+            raise ImageError(f"image is {w}x{h} but the calibration is for {cw}x{ch} (W x H); "
+                             f"--rescale corrects images resampled from {cw}x{ch} (same aspect "
+                             f"ratio)")
+        with self._lock:
+            hit = self._rescaled.get((w, h))
+        if hit is None:
+            from ..errors import CalibrationError
+
+            try:
+                hit = self.calibration.rescaled((w, h))
+            except CalibrationError as e:
+                raise ImageError(str(e)) from None
+            with self._lock:
+                self._rescaled[(w, h)] = hit
+        return hit
 
     def __getstate__(self):
         d = dict(self.__dict__)
-        for k in ("_lock", "_entries"):
+        for k in ("_lock", "_entries", "_rescaled"):
             d.pop(k, None)
         if d.get("device") is not None and not isinstance(d["device"], str):
             d["device"] = None   # pyopencl objects do not travel; the worker picks its own
@@ -244,9 +273,7 @@ class UndistorterCache:
     def check(self, size, channels: int, dtype) -> tuple:
         """The cache key for an image, or :class:`ImageError` saying why it cannot be corrected."""
         w, h = (int(v) for v in size)
-        cw, ch = self.calibration.image_size
-        if (w, h) != (cw, ch):
-            raise ImageError(f"image is {w}x{h} but the calibration is for {cw}x{ch} (W x H)")
+        self.calibration_for((w, h))
         dt = np.dtype(dtype)
         if dt not in _ENGINE_DTYPES:
             raise ImageError(f"unsupported pixel type {dt.name} (expected uint8, uint16 or float32)")
@@ -265,8 +292,8 @@ class UndistorterCache:
                 from ..host.engine import Undistorter
 
                 try:
-                    entry[1] = Undistorter(self.calibration, channels=key[1], dtype=key[2],
-                                           device=self.device, **self.options)
+                    entry[1] = Undistorter(self.calibration_for(key[0]), channels=key[1],
+                                           dtype=key[2], device=self.device, **self.options)
                 except Exception as e:  # noqa: BLE001 - remembered and reported per file
                     entry[2] = e
             if entry[2] is not None:
@@ -681,7 +708,7 @@ def correct_files(inputs, calibration, outdir, *, framing: str = "same", border:
                   skip_existing: bool = False, jpeg_quality: int = 95, recursive: bool = False,
                   progress: Callable | None = None, device=None, durable: bool = True,
                   get_undistorter: Callable | None = None,
-                  cancel: threading.Event | None = None) -> BatchReport:
+                  cancel: threading.Event | None = None, rescale: bool = False) -> BatchReport:
     """Correct many image files into ``outdir``, mirroring the input tree.
 
     ``inputs``: files, directories and globs (see
@@ -694,6 +721,10 @@ def correct_files(inputs, calibration, outdir, *, framing: str = "same", border:
     default :class:`UndistorterCache` (tests, custom runners).  ``cancel``:
     a ``threading.Event`` another thread may set to stop the run the way
     Ctrl-C does (the report then lists the rest as ``cancelled``).
+    ``rescale``: images of another size than the calibration's, with its
+    aspect ratio (to one pixel), are corrected with the calibration rescaled
+    to them (:meth:`~unbend.calib.calfile.Calibration.rescaled`) instead of
+    being reported as failed.
 
     Raises before any work: :class:`~unbend.errors.CalibrationError` (bad
     calibration), :class:`ImageError` (an input that does not exist, no
@@ -727,7 +758,8 @@ def correct_files(inputs, calibration, outdir, *, framing: str = "same", border:
         dev = select_device(device)        # a wrong --device fails here, before any work
         dev_name = dev.name.strip()
         get_undistorter = UndistorterCache(calibration, framing=framing, border=border,
-                                           border_value=border_value, refine=refine, device=dev)
+                                           border_value=border_value, refine=refine, device=dev,
+                                           rescale=rescale)
     outdir = check_output_dir(outdir)
     removed = clean_stale_temps(d for _, d in plan) + clean_stale_probes(outdir)
     if removed:

@@ -585,7 +585,8 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
                   framing: str = "same", border: str = "constant", border_value: float = 0.0,
                   refine="auto", device=None, max_frames: int | None = None,
                   read_timeout: float | None = 10.0, queue_size: int = 4, baseline: bool = False,
-                  progress: Callable | None = None, undistorter=None) -> VideoReport:
+                  progress: Callable | None = None, undistorter=None,
+                  rescale: bool = False) -> VideoReport:
     """Undistort a video (file, camera index or URL) into ``output`` (or
     only count, with ``output=None``).
 
@@ -597,6 +598,9 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
     without a frame that count as a stall (``None`` or 0: wait forever).
     ``queue_size``: depth of each queue between the stages.
     ``progress(frames_done, total_or_None)`` is called from the writer thread.
+    ``rescale``: frames of another size than the calibration's, with its
+    aspect ratio, are corrected with the calibration rescaled to them
+    (:meth:`~unbend.calib.calfile.Calibration.rescaled`).
 
     Raises before any work: :class:`VideoError` (missing file, source that
     cannot be opened, frame size other than the calibration's),
@@ -633,9 +637,19 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
         else:
             cal = undistorter.calibration
         cw, ch = cal.image_size
+        if w and h and (w, h) != (cw, ch) and rescale and undistorter is None:
+            from ..errors import CalibrationError
+
+            try:
+                cal = cal.rescaled((w, h))
+            except CalibrationError as e:
+                raise VideoError(f"{source}: {e}") from None
+            cw, ch = cal.image_size
         if w and h and (w, h) != (cw, ch):
             raise VideoError(f"{source}: frames are {w}x{h} but the calibration is for {cw}x{ch} "
-                             f"(W x H)")
+                             f"(W x H)" + ("" if rescale else
+                                           f"; --rescale corrects frames resampled from "
+                                           f"{cw}x{ch} (same aspect ratio)"))
         rep = VideoReport(source=str(source), output=str(out_path) if out_path else None,
                           codec=codec if out_path else None, width=cw, height=ch, fps_in=fps_in,
                           expected_frames=n_frames)

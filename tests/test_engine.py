@@ -575,23 +575,28 @@ def test_maps_are_what_the_kernel_samples(device, lens, framing):
     assert np.abs(out[..., 1] - my)[inside].max() < 1e-4
 
 
-def test_gray8_row_windows_match_the_per_lane_loads(device, monkeypatch):
-    """The gray8 fast path (16-byte row windows + byte shuffles, x86 only) reads
-    exactly the taps the per-lane loads read: outputs are bit-identical to the
-    same kernel built with -DNO_ROW_WINDOWS, on a strong lens where some 8-lane
-    groups fit the windows and some do not (counted from the engine's maps)."""
+@pytest.mark.parametrize("channels", [1, 3])
+def test_uint8_row_windows_match_the_per_lane_loads(device, monkeypatch, channels):
+    """The uint8 grey and RGB fast path (row windows + byte shuffles, x86
+    only) reads exactly the taps the per-lane loads read: outputs are
+    bit-identical to the same kernel built with -DNO_ROW_WINDOWS, on a strong
+    lens where some 8-lane groups fit the windows and some do not (counted
+    from the engine's maps)."""
     w, h = 203, 117
     L = 0.5 * math.hypot(w, h)
     cal = Calibration((w, h), BrownModel((w / 2 + 9.3, h / 2 - 5.1), (0.35 / L ** 2, 0.1 / L ** 4),
                                          (4e-3 / L, -3e-3 / L)))
-    img = np.random.default_rng(5).integers(0, 256, (h, w), dtype=np.uint8)
+    shape = (h, w) if channels == 1 else (h, w, channels)
+    img = np.random.default_rng(5).integers(0, 256, shape, dtype=np.uint8)
     # 'fill': output edges map to the source edges, where the windows would
     # leave the image and the per-lane loads take over
-    fast = Undistorter(cal, channels=1, dtype=np.uint8, refine=1, framing="fill", device=device)
+    fast = Undistorter(cal, channels=channels, dtype=np.uint8, refine=1, framing="fill",
+                       device=device)
     real = engine_mod.get_program
     monkeypatch.setattr(engine_mod, "get_program",
                         lambda ctx, src, opts=(): real(ctx, src, list(opts) + ["-DNO_ROW_WINDOWS=1"]))
-    plain = Undistorter(cal, channels=1, dtype=np.uint8, refine=1, framing="fill", device=device)
+    plain = Undistorter(cal, channels=channels, dtype=np.uint8, refine=1, framing="fill",
+                        device=device)
     assert np.array_equal(fast(img), plain(img))
     if fast.vector_width == 8:
         mx, my = fast.maps()
@@ -599,7 +604,8 @@ def test_gray8_row_windows_match_the_per_lane_loads(device, monkeypatch):
         n = (w // 8) * 8
         gx, gy = x0[:, :n].reshape(h, -1, 8), y0[:, :n].reshape(h, -1, 8)
         ylo = np.minimum(gy[..., 0], gy[..., 7])
-        fits = (np.all((gx - gx[..., :1] >= 0) & (gx - gx[..., :1] <= 14), axis=-1)
+        span, room = (14, 16) if channels == 1 else (8, 11)
+        fits = (np.all((gx - gx[..., :1] >= 0) & (gx - gx[..., :1] <= span), axis=-1)
                 & np.all((gy - ylo[..., None] >= 0) & (gy - ylo[..., None] <= 1), axis=-1)
-                & (ylo + 2 <= h - 1) & (gx[..., 0] + 16 <= w))
+                & (ylo + 2 <= h - 1) & (gx[..., 0] + room <= w))
         assert 0.0 < fits.mean() < 1.0, fits.mean()

@@ -784,13 +784,16 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #define U16AT(p) ((int)((__global const u16_unaligned *)(p))->v)
 #define U32AT(p) ((int)((__global const u32_unaligned *)(p))->v)
 #define BYTE_F(x, k) TO_F(((x) >> (8 * (k))) & 0xFF)
-#if CHANNELS == 1
-        vi P0, P1;
 #if VW == 8 && defined(__SSSE3__) && defined(__has_builtin) && !defined(NO_ROW_WINDOWS)
 #if __has_builtin(__builtin_ia32_pshufb128)
 #define ROW_WINDOWS 1
+#define PSHUFB(w, i) as_uchar16(__builtin_ia32_pshufb128(as_char16(w), as_char16(i)))
+        typedef struct __attribute__((packed)) { uchar16 v; } u128_unaligned;
+#define W16AT(p) (((__global const u128_unaligned *)(p))->v)
 #endif
 #endif
+#if CHANNELS == 1
+        vi P0, P1;
 #ifdef ROW_WINDOWS
         /* x86 (SSSE3): the 8 lanes' taps usually lie in a 16-byte window of
          * each of at most three rows (ylo .. ylo + 2, starting at the first
@@ -806,8 +809,6 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
         const vi dy8 = y0 - ylo;
         const vi win = (as_uint8(cx - xlo) <= (uint8)(14u)) & (as_uint8(dy8) <= (uint8)(1u));
         if (interior & ALL_LANES(win) & (ylo + 2 <= H - 1) & (xlo + 16 <= W)) {
-            typedef struct __attribute__((packed)) { uchar16 v; } u128_unaligned;
-#define W16AT(p) (((__global const u128_unaligned *)(p))->v)
             const uchar8 ia = convert_uchar8(cx - xlo);
             const char16 idx = as_char16((uchar16)(ia, ia + (uchar8)(1)));
             __global const pix_t *row = src + ylo * W + xlo;
@@ -819,7 +820,6 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
             B0_0 = TO_F(convert_int8(select(s0.hi, s1.hi, down)));
             A1_0 = TO_F(convert_int8(select(s1.lo, s2.lo, down)));
             B1_0 = TO_F(convert_int8(select(s1.hi, s2.hi, down)));
-#undef W16AT
         } else
 #endif
         {
@@ -829,6 +829,43 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
         }
 #elif CHANNELS == 3
         vi X0, Y0, X1, Y1;                           /* R0 G0 B0 R1 | G1 B1 */
+#ifdef ROW_WINDOWS
+        /* RGB: as the gray8 windows, 32 bytes (two 16-byte loads) of each of
+         * three rows from the first lane's pixel; for each channel one
+         * 16-byte result (tap a of the 8 lanes | tap b) from two shuffles,
+         * one per half (an index with its high bit set gives 0 in pshufb).
+         * Needs every lane's pair within 11 pixels of the first's (byte
+         * 3 * 8 + 5 < 32). */
+        const int xlo = LANE(cx, 0);
+        const int ylo = min(LANE(y0, 0), LANE(y0, 7));
+        const vi dy8 = y0 - ylo;
+        const vi win = (as_uint8(cx - xlo) <= (uint8)(8u)) & (as_uint8(dy8) <= (uint8)(1u));
+        if (interior & ALL_LANES(win) & (ylo + 2 <= H - 1) & (xlo + 11 <= W)) {
+            const uchar8 b3 = convert_uchar8(3 * (cx - xlo));
+            const uchar16 i0 = (uchar16)(b3, b3 + (uchar8)(3));
+            const uchar16 i1 = i0 + (uchar16)(1), i2 = i0 + (uchar16)(2);
+            /* the low half's index (high bit set: 0 from it) and the high half's */
+#define HALVES(i, lo, hi) const uchar16 hm_##i = as_uchar16(i >= (uchar16)(16)) & (uchar16)(0x80); \
+            const uchar16 lo = i | hm_##i, hi = i | (hm_##i ^ (uchar16)(0x80));
+            HALVES(i0, l0, h0) HALVES(i1, l1, h1) HALVES(i2, l2, h2)
+#undef HALVES
+            __global const pix_t *row = src + (ylo * W + xlo) * 3;
+#define ROW3(n, p) const uchar16 wl##n = W16AT(p), wh##n = W16AT((p) + 16);                    \
+            const uchar16 rw##n##c0 = PSHUFB(wl##n, l0) | PSHUFB(wh##n, h0);                     \
+            const uchar16 rw##n##c1 = PSHUFB(wl##n, l1) | PSHUFB(wh##n, h1);                     \
+            const uchar16 rw##n##c2 = PSHUFB(wl##n, l2) | PSHUFB(wh##n, h2);
+            ROW3(0, row) ROW3(1, row + 3 * W) ROW3(2, row + 6 * W)
+#undef ROW3
+            const char16 down = as_char16((uchar16)(convert_uchar8(dy8 != 0),
+                                                    convert_uchar8(dy8 != 0)));
+#define TAPS(c) { const uchar16 t = select(rw0c##c, rw1c##c, down), u = select(rw1c##c, rw2c##c, down); \
+                  A0_##c = TO_F(convert_int8(t.lo)); B0_##c = TO_F(convert_int8(t.hi));            \
+                  A1_##c = TO_F(convert_int8(u.lo)); B1_##c = TO_F(convert_int8(u.hi)); }
+            TAPS(0) TAPS(1) TAPS(2)
+#undef TAPS
+        } else
+#endif
+        {
 #define PAIRS(i) LANE(X0, i) = U32AT(src + LANE(I0, i)); LANE(Y0, i) = U16AT(src + LANE(I0, i) + 4); \
                  LANE(X1, i) = U32AT(src + LANE(I1, i)); LANE(Y1, i) = U16AT(src + LANE(I1, i) + 4);
         FOR_LANES(PAIRS)
@@ -836,6 +873,7 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
         B0_0 = BYTE_F(X0, 3); B0_1 = BYTE_F(Y0, 0); B0_2 = BYTE_F(Y0, 1);
         A1_0 = BYTE_F(X1, 0); A1_1 = BYTE_F(X1, 1); A1_2 = BYTE_F(X1, 2);
         B1_0 = BYTE_F(X1, 3); B1_1 = BYTE_F(Y1, 0); B1_2 = BYTE_F(Y1, 1);
+        }
 #else
         vi X0, Y0, X1, Y1;                           /* RGBA | RGBA */
 #define PAIRS(i) LANE(X0, i) = U32AT(src + LANE(I0, i)); LANE(Y0, i) = U32AT(src + LANE(I0, i) + 4); \
@@ -850,6 +888,11 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #undef BYTE_F
 #undef U32AT
 #undef U16AT
+#ifdef ROW_WINDOWS
+#undef ROW_WINDOWS
+#undef PSHUFB
+#undef W16AT
+#endif
     }
 #else
     FOR_LANES(GATHER)

@@ -894,6 +894,47 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #undef W16AT
 #endif
     }
+#elif DTYPE == 1 && CHANNELS == 1 && VW == 8 && defined(__ENDIAN_LITTLE__) && \
+      defined(__SSSE3__) && defined(__has_builtin) && !defined(NO_ROW_WINDOWS)
+#if __has_builtin(__builtin_ia32_pshufb128)
+    /* uint16 grey: the row windows of the uint8 path with 2-byte pixels:
+     * 32 bytes per row from the first lane's pixel, every lane's pair within
+     * 14 pixels of it; tap a and tap b of the 8 lanes are one 16-byte result
+     * each (two shuffles: one per half of the window). */
+    const int xlo = LANE(cx, 0);
+    const int ylo = min(LANE(y0, 0), LANE(y0, 7));
+    const vi dy8 = y0 - ylo;
+    const vi win = (as_uint8(cx - xlo) <= (uint8)(14u)) & (as_uint8(dy8) <= (uint8)(1u));
+    if (interior & ALL_LANES(win) & (ylo + 2 <= H - 1) & (xlo + 16 <= W)) {
+        typedef struct __attribute__((packed)) { uchar16 v; } u128_unaligned;
+#define W16AT(p) (((__global const u128_unaligned *)(p))->v)
+#define PSHUFB(w, i) as_uchar16(__builtin_ia32_pshufb128(as_char16(w), as_char16(i)))
+        /* byte k of lane j's pixel o_j: 2 o_j + k; tap b: + 2 */
+        const uchar8 b2 = convert_uchar8(2 * (cx - xlo));
+        const uchar16 ia = (uchar16)(b2, b2 + (uchar8)(1)).s08192a3b4c5d6e7f;
+        const uchar16 ib = ia + (uchar16)(2);
+#define HALVES(i, lo, hi) const uchar16 hm_##i = as_uchar16(i >= (uchar16)(16)) & (uchar16)(0x80); \
+        const uchar16 lo = i | hm_##i, hi = i | (hm_##i ^ (uchar16)(0x80));
+        HALVES(ia, la, ha) HALVES(ib, lb, hb)
+#undef HALVES
+        __global const uchar *row = (__global const uchar *)(src + ylo * W + xlo);
+#define ROW2(n, p) const uchar16 wl##n = W16AT(p), wh##n = W16AT((p) + 16);                    \
+        const uchar16 ta##n = PSHUFB(wl##n, la) | PSHUFB(wh##n, ha);                           \
+        const uchar16 tb##n = PSHUFB(wl##n, lb) | PSHUFB(wh##n, hb);
+        ROW2(0, row) ROW2(1, row + 2 * W) ROW2(2, row + 4 * W)
+#undef ROW2
+        const short8 down = convert_short8(dy8 != 0);
+        A0_0 = TO_F(convert_int8(select(as_ushort8(ta0), as_ushort8(ta1), down)));
+        B0_0 = TO_F(convert_int8(select(as_ushort8(tb0), as_ushort8(tb1), down)));
+        A1_0 = TO_F(convert_int8(select(as_ushort8(ta1), as_ushort8(ta2), down)));
+        B1_0 = TO_F(convert_int8(select(as_ushort8(tb1), as_ushort8(tb2), down)));
+#undef PSHUFB
+#undef W16AT
+    } else
+#endif
+    {
+        FOR_LANES(GATHER)
+    }
 #else
     FOR_LANES(GATHER)
 #endif

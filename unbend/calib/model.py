@@ -341,11 +341,21 @@ class BrownModel:
         shape ``x.shape + (2, 2)``; used by the Newton inverse (the CPU
         reference and the kernel's refinement step).
         """
+        fx, fy, jxx, jxy, jyx, jyy = self.apply_with_jacobian_parts(x, y)
+        J = np.stack([np.stack([jxx, jxy], -1), np.stack([jyx, jyy], -1)], -2)
+        return fx, fy, J
+
+    def apply_with_jacobian_parts(self, x, y):
+        """:meth:`apply_with_jacobian` as ``(x', y', Jxx, Jxy, Jyx, Jyy)``:
+        the four Jacobian entries as separate arrays (no stacking; the Newton
+        inverse uses them so)."""
         x = np.asarray(x, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         x, y = np.broadcast_arrays(x, y)
         dx = x - self.centre[0]
         dy = y - self.centre[1]
+        if self.gain.kind == "none" and len(self.tangential) in (0, 2):
+            return self._jacobian_parts_plain(x, y, dx, dy)
         r2 = dx * dx + dy * dy
         ox = np.zeros(dx.shape)
         oy = np.zeros(dx.shape)
@@ -385,8 +395,37 @@ class BrownModel:
             jxy = jxy + (2 * p1 * dy + 2 * p2 * dx) * S + ax * dS * 2 * dy
             jyx = jyx + (2 * p1 * dy + 2 * p2 * dx) * S + ay * dS * 2 * dx
             jyy = jyy + (2 * p1 * dx + 6 * p2 * dy) * S + ay * dS * 2 * dy
-        J = np.stack([np.stack([jxx, jxy], -1), np.stack([jyx, jyy], -1)], -2)
-        return x + ox, y + oy, J
+        return x + ox, y + oy, jxx, jxy, jyx, jyy
+
+    def _jacobian_parts_plain(self, x, y, dx, dy):
+        """:meth:`apply_with_jacobian_parts` without a gain and with P1, P2
+        only (the common case): the same expressions with the shared terms
+        computed once (about half the array operations)."""
+        dx2, dy2, dxy = dx * dx, dy * dy, dx * dy
+        r2 = dx2 + dy2
+        if self.radial:
+            R = _poly(self.radial, r2) * r2                     # sum K_i r^2i
+            t = 2.0 * _dpoly_r2(self.radial, r2)                 # 2 dR/d(r^2)
+            ox, oy = dx * R, dy * R
+            one_r = 1.0 + R
+            jxx, jyy = one_r + t * dx2, one_r + t * dy2
+            jxy = t * dxy
+            jyx = jxy.copy()
+        else:
+            ox, oy = np.zeros(dx.shape), np.zeros(dx.shape)
+            jxx, jyy = np.ones(dx.shape), np.ones(dx.shape)
+            jxy, jyx = np.zeros(dx.shape), np.zeros(dx.shape)
+        if self.tangential:
+            p1, p2 = self.tangential
+            ox = ox + (p1 * (r2 + 2.0 * dx2) + 2.0 * p2 * dxy)
+            oy = oy + (2.0 * p1 * dxy + p2 * (r2 + 2.0 * dy2))
+            px, py = 2.0 * p1 * dx, 2.0 * p2 * dy
+            cross = 2.0 * p1 * dy + 2.0 * p2 * dx
+            jxx = jxx + (3.0 * px + py)
+            jyy = jyy + (px + 3.0 * py)
+            jxy = jxy + cross
+            jyx = jyx + cross
+        return x + ox, y + oy, jxx, jxy, jyx, jyy
 
     def jacobian(self, x, y) -> np.ndarray:
         """Analytic Jacobian only; see :meth:`apply_with_jacobian`."""

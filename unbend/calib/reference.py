@@ -96,17 +96,20 @@ def invert(model: BrownModel, tx, ty, x0=None, y0=None, tol: float = 1e-10,
     converged = np.zeros(tx.size, dtype=bool)
     residual = np.full(tx.size, np.inf)
     it = 0
+    carried = None    # the model and its Jacobian at x[active], y[active], from the last step
     for it in range(1, max_iter + 1):
         if active.size == 0:
             it -= 1
             break
         ax, ay = x[active], y[active]
-        fx, fy, J = model.apply_with_jacobian(ax, ay)
+        if carried is None:
+            fx, fy, a, b, c, d = model.apply_with_jacobian_parts(ax, ay)
+        else:
+            fx, fy, a, b, c, d = carried
         ex, ey = fx - tx[active], fy - ty[active]
         err = np.hypot(ex, ey)
         residual[active] = err
         done = err <= tol
-        a, b, c, d = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]
         det = a * d - b * c
         converged[active[done & (det > 0)]] = True
         keep = ~done
@@ -125,7 +128,9 @@ def invert(model: BrownModel, tx, ty, x0=None, y0=None, tol: float = 1e-10,
         nx, ny = ax - sx, ay - sy
         stuck = np.zeros(active.size, dtype=bool)
         for k in range(31):  # backtracking on points whose residual grew
-            gx, gy = model.apply(nx, ny)
+            # with the Jacobian: at the accepted points it is the next iteration's
+            parts = model.apply_with_jacobian_parts(nx, ny)
+            gx, gy = parts[0], parts[1]
             nerr = np.hypot(gx - tx[active], gy - ty[active])
             worse = ~(nerr <= err)
             if not worse.any():
@@ -139,6 +144,7 @@ def invert(model: BrownModel, tx, ty, x0=None, y0=None, tol: float = 1e-10,
         x[active] = np.where(stuck, ax, nx)
         y[active] = np.where(stuck, ay, ny)
         active = active[~stuck]
+        carried = tuple(v[~stuck] for v in parts)   # parts were evaluated at nx, ny
     else:
         # final residual check after the last update
         if active.size:

@@ -494,7 +494,8 @@ class Undistorter:
         w, h = self.size
         if image.shape[:2] != (h, w):
             raise ImageError(f"image: expected size {w}x{h} (W x H, from the calibration), got "
-                             f"{image.shape[1]}x{image.shape[0]}")
+                             f"{image.shape[1]}x{image.shape[0]} (for images resampled from "
+                             f"{w}x{h}, build the engine from calibration.rescaled((W, H)))")
         return image
 
     def _alloc(self):

@@ -348,3 +348,21 @@ def test_gain_rejects_bad_parameters(kind, params):
 def test_unity_rejects_unknown_kinds(kind):
     with pytest.raises(ValueError):
         Gain.unity(kind)
+
+
+def test_plain_jacobian_path_equals_the_general_one():
+    """apply_with_jacobian_parts takes a shortcut for models without a gain
+    and with P1, P2 only; it gives the general expressions' values (the
+    general path is forced with an explicit P3 = 0)."""
+    rng = np.random.default_rng(4)
+    x, y = rng.uniform(-10, 650, 2000), rng.uniform(-10, 490, 2000)
+    for radial, tang in [((1e-6, 2e-12, -1e-18), (1e-6, -2e-6)), ((1e-6,), ()), ((), (1e-6, -2e-6)),
+                         ((), ())]:
+        m = BrownModel((320.3, 241.1), radial, tang)
+        general = BrownModel(m.centre, radial, tang + (0.0,) if tang else (0.0, 0.0, 0.0))
+        a = m.apply_with_jacobian_parts(x, y)
+        b = general.apply_with_jacobian_parts(x, y)
+        for u, v in zip(a, b):
+            assert u.shape == x.shape and np.allclose(u, v, rtol=1e-14, atol=1e-12)
+        fx, fy, J = m.apply_with_jacobian(x, y)
+        assert np.array_equal(J[:, 0, 1], a[3]) and np.array_equal(J[:, 1, 0], a[4])

@@ -575,10 +575,12 @@ def test_maps_are_what_the_kernel_samples(device, lens, framing):
     assert np.abs(out[..., 1] - my)[inside].max() < 1e-4
 
 
-@pytest.mark.parametrize("channels,dtype", [(1, np.uint8), (3, np.uint8), (1, np.uint16)])
+@pytest.mark.parametrize("channels,dtype", [(1, np.uint8), (3, np.uint8), (1, np.uint16),
+                                            (1, np.float32)])
 def test_row_windows_match_the_per_lane_loads(device, monkeypatch, channels, dtype):
-    """The uint8 grey and RGB and uint16 grey fast path (row windows + byte
-    shuffles, x86 only) reads exactly the taps the per-lane loads read: outputs are
+    """The uint8 grey and RGB, uint16 grey and float32 grey fast paths (row
+    windows + byte shuffles or float permutes, x86 only) read exactly the taps
+    the per-lane loads read: outputs are
     bit-identical to the same kernel built with -DNO_ROW_WINDOWS, on a strong
     lens where some 8-lane groups fit the windows and some do not (counted
     from the engine's maps)."""
@@ -587,8 +589,9 @@ def test_row_windows_match_the_per_lane_loads(device, monkeypatch, channels, dty
     cal = Calibration((w, h), BrownModel((w / 2 + 9.3, h / 2 - 5.1), (0.35 / L ** 2, 0.1 / L ** 4),
                                          (4e-3 / L, -3e-3 / L)))
     shape = (h, w) if channels == 1 else (h, w, channels)
-    img = np.random.default_rng(5).integers(0, np.iinfo(dtype).max, shape, endpoint=True,
-                                            dtype=dtype)
+    rng = np.random.default_rng(5)
+    img = (rng.random(shape).astype(dtype) if dtype == np.float32 else
+           rng.integers(0, np.iinfo(dtype).max, shape, endpoint=True, dtype=dtype))
     # 'fill': output edges map to the source edges, where the windows would
     # leave the image and the per-lane loads take over
     fast = Undistorter(cal, channels=channels, dtype=dtype, refine=1, framing="fill",

@@ -935,6 +935,39 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
     {
         FOR_LANES(GATHER)
     }
+#elif DTYPE == 2 && CHANNELS == 1 && VW == 8 && defined(__AVX512VL__) && \
+      defined(__has_builtin) && !defined(NO_ROW_WINDOWS)
+#if __has_builtin(__builtin_ia32_vpermi2varps256)
+    /* float32 grey, AVX-512VL: 16 floats (two 32-byte loads) of each of three
+     * rows from the first lane's pixel, every lane's pair within 14 pixels of
+     * it; tap a and tap b of the 8 lanes are one two-source permute each
+     * (vpermi2ps) per row. */
+    const int xlo = LANE(cx, 0);
+    const int ylo = min(LANE(y0, 0), LANE(y0, 7));
+    const vi dy8 = y0 - ylo;
+    const vi o8 = cx - xlo;
+    const vi win = (as_uint8(o8) <= (uint8)(14u)) & (as_uint8(dy8) <= (uint8)(1u));
+    if (interior & ALL_LANES(win) & (ylo + 2 <= H - 1) & (xlo + 16 <= W)) {
+        typedef struct __attribute__((packed)) { float8 v; } f256_unaligned;
+#define F8AT(p) (((__global const f256_unaligned *)(p))->v)
+        __global const float *row = src + ylo * W + xlo;
+        const vi o1 = o8 + 1;
+#define ROWF(n, p) const float8 wl##n = F8AT(p), wh##n = F8AT((p) + 8);                        \
+        const float8 ta##n = __builtin_ia32_vpermi2varps256(wl##n, o8, wh##n);                 \
+        const float8 tb##n = __builtin_ia32_vpermi2varps256(wl##n, o1, wh##n);
+        ROWF(0, row) ROWF(1, row + W) ROWF(2, row + 2 * W)
+#undef ROWF
+#undef F8AT
+        const vi down = dy8 != 0;
+        A0_0 = select(ta0, ta1, down);
+        B0_0 = select(tb0, tb1, down);
+        A1_0 = select(ta1, ta2, down);
+        B1_0 = select(tb1, tb2, down);
+    } else
+#endif
+    {
+        FOR_LANES(GATHER)
+    }
 #else
     FOR_LANES(GATHER)
 #endif

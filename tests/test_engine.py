@@ -575,10 +575,10 @@ def test_maps_are_what_the_kernel_samples(device, lens, framing):
     assert np.abs(out[..., 1] - my)[inside].max() < 1e-4
 
 
-@pytest.mark.parametrize("channels,dtype", [(1, np.uint8), (3, np.uint8), (1, np.uint16),
-                                            (1, np.float32)])
+@pytest.mark.parametrize("channels,dtype", [(1, np.uint8), (3, np.uint8), (4, np.uint8),
+                                            (1, np.uint16), (1, np.float32)])
 def test_row_windows_match_the_per_lane_loads(device, monkeypatch, channels, dtype):
-    """The uint8 grey and RGB, uint16 grey and float32 grey fast paths (row
+    """The uint8 grey, RGB and RGBA, uint16 grey and float32 grey fast paths (row
     windows + byte shuffles or float permutes, x86 only) read exactly the taps
     the per-lane loads read: outputs are
     bit-identical to the same kernel built with -DNO_ROW_WINDOWS, on a strong

@@ -711,8 +711,29 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
     const int first = v * W + ub;
     __global pix_t *q = dst + first * CHANNELS;
 
+#if CHANNELS == 4 && DTYPE == 0 && VW == 8 && defined(__AVX512VL__) && defined(__has_builtin) && \
+    defined(__ENDIAN_LITTLE__) && !defined(NO_ROW_WINDOWS)
+#if __has_builtin(__builtin_ia32_vpermi2vard256)
+#define RGBA_WINDOWS 1
+#endif
+#endif
+#ifdef RGBA_WINDOWS
+    /* uint8 RGBA, AVX-512VL: each RGBA pixel is one 32-bit int; 16 of them
+     * (two 32-byte loads) per row for three rows from the first lane's pixel,
+     * every lane's pair within 14 pixels of it; tap a and tap b of the 8
+     * lanes are one two-source permute (vpermi2d) each per row.  Then the
+     * planar path below.  Elsewhere the pixel-vector path. */
+    const int wxlo = LANE(cx, 0);
+    const int wylo = min(LANE(y0, 0), LANE(y0, 7));
+    const vi wdy = y0 - wylo, wo = cx - wxlo;
+    const int rgba_window = interior &
+        ALL_LANES((as_uint8(wo) <= (uint8)(14u)) & (as_uint8(wdy) <= (uint8)(1u))) &
+        (wylo + 2 <= H - 1) & (wxlo + 16 <= W);
+#else
+    const int rgba_window = 0;
+#endif
 #if CHANNELS == 4 && VW > 1
-    if (interior) {
+    if (interior & !rgba_window) {
         /* RGBA in pixel-vector form: the two pixels of a lane pair are one
          * float8 (RGBA RGBA), so the channels need no transposing; each tap
          * is one aligned 4-element load. */
@@ -876,9 +897,28 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
         }
 #else
         vi X0, Y0, X1, Y1;                           /* RGBA | RGBA */
+#ifdef RGBA_WINDOWS
+        if (rgba_window) {
+            typedef struct __attribute__((packed)) { int8 v; } i256_unaligned;
+#define I8AT(p) (((__global const i256_unaligned *)(p))->v)
+            __global const int *wrow = (__global const int *)(src + (wylo * W + wxlo) * 4);
+            const vi wo1 = wo + 1;
+#define ROWI(n, p) const vi wl##n = I8AT(p), wh##n = I8AT((p) + 8);                           \
+            const vi ta##n = __builtin_ia32_vpermi2vard256(wl##n, wo, wh##n);                 \
+            const vi tb##n = __builtin_ia32_vpermi2vard256(wl##n, wo1, wh##n);
+            ROWI(0, wrow) ROWI(1, wrow + W) ROWI(2, wrow + 2 * W)
+#undef ROWI
+#undef I8AT
+            const vi down = wdy != 0;
+            X0 = select(ta0, ta1, down); Y0 = select(tb0, tb1, down);
+            X1 = select(ta1, ta2, down); Y1 = select(tb1, tb2, down);
+        } else
+#endif
+        {
 #define PAIRS(i) LANE(X0, i) = U32AT(src + LANE(I0, i)); LANE(Y0, i) = U32AT(src + LANE(I0, i) + 4); \
                  LANE(X1, i) = U32AT(src + LANE(I1, i)); LANE(Y1, i) = U32AT(src + LANE(I1, i) + 4);
         FOR_LANES(PAIRS)
+        }
         A0_0 = BYTE_F(X0, 0); A0_1 = BYTE_F(X0, 1); A0_2 = BYTE_F(X0, 2); A0_3 = BYTE_F(X0, 3);
         B0_0 = BYTE_F(Y0, 0); B0_1 = BYTE_F(Y0, 1); B0_2 = BYTE_F(Y0, 2); B0_3 = BYTE_F(Y0, 3);
         A1_0 = BYTE_F(X1, 0); A1_1 = BYTE_F(X1, 1); A1_2 = BYTE_F(X1, 2); A1_3 = BYTE_F(X1, 3);
@@ -892,6 +932,9 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #undef ROW_WINDOWS
 #undef PSHUFB
 #undef W16AT
+#endif
+#ifdef RGBA_WINDOWS
+#undef RGBA_WINDOWS
 #endif
     }
 #elif DTYPE == 1 && CHANNELS == 1 && VW == 8 && defined(__ENDIAN_LITTLE__) && \

@@ -668,6 +668,48 @@ INLINE vf SAT_ROUND(const vf val)
         res = CONVERT_OUT(top + wy * (bot - top));                   \
     }
 
+/* ------------------------------------------- x86 row windows (sample_store) */
+/* Where the 8 lanes' interior taps lie in a short run of each of three rows,
+ * the run is loaded whole and the taps are picked out of it by shuffles or
+ * permutes instead of one load per lane: ROW_PSHUFB (SSSE3 pshufb: uint8
+ * grey and RGB, uint16 grey), ROW_VPERMI2 (AVX-512VL vpermi2ps / vpermi2d:
+ * float32 grey, uint8 RGBA).  Bit-identical to the per-lane loads, which
+ * -DNO_ROW_WINDOWS selects everywhere (tests/test_engine.py builds both). */
+#if VW == 8 && defined(__ENDIAN_LITTLE__) && defined(__has_builtin) && !defined(NO_ROW_WINDOWS)
+#if defined(__SSSE3__)
+#if __has_builtin(__builtin_ia32_pshufb128)
+#define ROW_PSHUFB 1
+#endif
+#endif
+#if defined(__AVX512VL__)
+#if __has_builtin(__builtin_ia32_vpermi2varps256) && __has_builtin(__builtin_ia32_vpermi2vard256)
+#define ROW_VPERMI2 1
+#endif
+#endif
+#endif
+#ifdef ROW_PSHUFB
+typedef struct __attribute__((packed)) { uchar16 v; } u128_unaligned;
+#define W16AT(p) (((__global const u128_unaligned *)(p))->v)       /* unaligned 16 bytes */
+#define PSHUFB(w, i) as_uchar16(__builtin_ia32_pshufb128(as_char16(w), as_char16(i)))
+/* pshufb indices that read byte i (0..31) of a 32-byte window from its low
+ * 16 bytes (lo) and from its high 16 (hi): an index with the high bit set
+ * gives 0, so PSHUFB(low half, lo) | PSHUFB(high half, hi) is byte i */
+#define HALVES(i, lo, hi) const uchar16 hm_##i = as_uchar16(i >= (uchar16)(16)) & (uchar16)(0x80); \
+        const uchar16 lo = i | hm_##i, hi = i | (hm_##i ^ (uchar16)(0x80));
+#endif
+/* The window test, in sample_store (interior only: cx = x0, cy0 = y0):
+ * every lane's pair column within `span` pixels of the first lane's (wxlo),
+ * every lane's top row wylo or wylo + 1 (wdy 0 or 1), and the three rows and
+ * `room` columns from wxlo inside the image.  Declares wxlo, wylo, wdy,
+ * wo = cx - wxlo and window (the test's result). */
+#define ROW_WINDOW(span, room)                                                              \
+    const int wxlo = LANE(cx, 0);                                                           \
+    const int wylo = min(LANE(y0, 0), LANE(y0, 7));                                         \
+    const vi wdy = y0 - wylo, wo = cx - wxlo;                                               \
+    const int window = interior &                                                           \
+        ALL_LANES((as_uint8(wo) <= (uint8)(span)) & (as_uint8(wdy) <= (uint8)(1u))) &      \
+        (wylo + 2 <= H - 1) & (wxlo + (room) <= W)
+
 /* Bilinear samples (Eq 2-2) at (u + bx, v + by), written to dst row v from
  * column ub (VW pixels), with the border semantics of
  * reference.remap_bilinear: each of the four taps outside the image is the
@@ -711,24 +753,14 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
     const int first = v * W + ub;
     __global pix_t *q = dst + first * CHANNELS;
 
-#if CHANNELS == 4 && DTYPE == 0 && VW == 8 && defined(__AVX512VL__) && defined(__has_builtin) && \
-    defined(__ENDIAN_LITTLE__) && !defined(NO_ROW_WINDOWS)
-#if __has_builtin(__builtin_ia32_vpermi2vard256)
-#define RGBA_WINDOWS 1
-#endif
-#endif
-#ifdef RGBA_WINDOWS
+#if CHANNELS == 4 && DTYPE == 0 && defined(ROW_VPERMI2)
     /* uint8 RGBA, AVX-512VL: each RGBA pixel is one 32-bit int; 16 of them
      * (two 32-byte loads) per row for three rows from the first lane's pixel,
      * every lane's pair within 14 pixels of it; tap a and tap b of the 8
      * lanes are one two-source permute (vpermi2d) each per row.  Then the
      * planar path below.  Elsewhere the pixel-vector path. */
-    const int wxlo = LANE(cx, 0);
-    const int wylo = min(LANE(y0, 0), LANE(y0, 7));
-    const vi wdy = y0 - wylo, wo = cx - wxlo;
-    const int rgba_window = interior &
-        ALL_LANES((as_uint8(wo) <= (uint8)(14u)) & (as_uint8(wdy) <= (uint8)(1u))) &
-        (wylo + 2 <= H - 1) & (wxlo + 16 <= W);
+    ROW_WINDOW(14u, 16);
+    const int rgba_window = window;
 #else
     const int rgba_window = 0;
 #endif
@@ -805,38 +837,27 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #define U16AT(p) ((int)((__global const u16_unaligned *)(p))->v)
 #define U32AT(p) ((int)((__global const u32_unaligned *)(p))->v)
 #define BYTE_F(x, k) TO_F(((x) >> (8 * (k))) & 0xFF)
-#if VW == 8 && defined(__SSSE3__) && defined(__has_builtin) && !defined(NO_ROW_WINDOWS)
-#if __has_builtin(__builtin_ia32_pshufb128)
-#define ROW_WINDOWS 1
-#define PSHUFB(w, i) as_uchar16(__builtin_ia32_pshufb128(as_char16(w), as_char16(i)))
-        typedef struct __attribute__((packed)) { uchar16 v; } u128_unaligned;
-#define W16AT(p) (((__global const u128_unaligned *)(p))->v)
-#endif
-#endif
 #if CHANNELS == 1
         vi P0, P1;
-#ifdef ROW_WINDOWS
+#ifdef ROW_PSHUFB
         /* x86 (SSSE3): the 8 lanes' taps usually lie in a 16-byte window of
-         * each of at most three rows (ylo .. ylo + 2, starting at the first
-         * lane's column xlo): one unaligned 16-byte load per row and one
+         * each of at most three rows (wylo .. wylo + 2, starting at the first
+         * lane's column wxlo): one unaligned 16-byte load per row and one
          * byte shuffle (pshufb) per row give all 16 taps of the row, instead
          * of 16 scalar loads.  Where the lanes' columns span more than 15
          * bytes, their rows more than two, or a window would leave the
          * image, the per-lane loads below are used.  Interior only (no
          * clamping there: cx = x0, cy0 = y0).  Measured on an AVX-512 Xeon,
-         * 1080p gray8: about 10 % off the kernel time. */
-        const int xlo = LANE(cx, 0);
-        const int ylo = min(LANE(y0, 0), LANE(y0, 7));
-        const vi dy8 = y0 - ylo;
-        const vi win = (as_uint8(cx - xlo) <= (uint8)(14u)) & (as_uint8(dy8) <= (uint8)(1u));
-        if (interior & ALL_LANES(win) & (ylo + 2 <= H - 1) & (xlo + 16 <= W)) {
-            const uchar8 ia = convert_uchar8(cx - xlo);
-            const char16 idx = as_char16((uchar16)(ia, ia + (uchar8)(1)));
-            __global const pix_t *row = src + ylo * W + xlo;
-            const uchar16 s0 = as_uchar16(__builtin_ia32_pshufb128(as_char16(W16AT(row)), idx));
-            const uchar16 s1 = as_uchar16(__builtin_ia32_pshufb128(as_char16(W16AT(row + W)), idx));
-            const uchar16 s2 = as_uchar16(__builtin_ia32_pshufb128(as_char16(W16AT(row + 2 * W)), idx));
-            const char8 down = convert_char8(dy8 != 0);     /* the lane's top row is ylo + 1 */
+         * 1080p gray8: about 15 % off the kernel time. */
+        ROW_WINDOW(14u, 16);
+        if (window) {
+            const uchar8 ia = convert_uchar8(wo);
+            const uchar16 idx = (uchar16)(ia, ia + (uchar8)(1));
+            __global const pix_t *row = src + wylo * W + wxlo;
+            const uchar16 s0 = PSHUFB(W16AT(row), idx);
+            const uchar16 s1 = PSHUFB(W16AT(row + W), idx);
+            const uchar16 s2 = PSHUFB(W16AT(row + 2 * W), idx);
+            const char8 down = convert_char8(wdy != 0);     /* the lane's top row is wylo + 1 */
             A0_0 = TO_F(convert_int8(select(s0.lo, s1.lo, down)));
             B0_0 = TO_F(convert_int8(select(s0.hi, s1.hi, down)));
             A1_0 = TO_F(convert_int8(select(s1.lo, s2.lo, down)));
@@ -850,35 +871,28 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
         }
 #elif CHANNELS == 3
         vi X0, Y0, X1, Y1;                           /* R0 G0 B0 R1 | G1 B1 */
-#ifdef ROW_WINDOWS
+#ifdef ROW_PSHUFB
         /* RGB: as the gray8 windows, 32 bytes (two 16-byte loads) of each of
          * three rows from the first lane's pixel; for each channel one
          * 16-byte result (tap a of the 8 lanes | tap b) from two shuffles,
          * one per half (an index with its high bit set gives 0 in pshufb).
-         * Needs every lane's pair within 11 pixels of the first's (byte
-         * 3 * 8 + 5 < 32). */
-        const int xlo = LANE(cx, 0);
-        const int ylo = min(LANE(y0, 0), LANE(y0, 7));
-        const vi dy8 = y0 - ylo;
-        const vi win = (as_uint8(cx - xlo) <= (uint8)(8u)) & (as_uint8(dy8) <= (uint8)(1u));
-        if (interior & ALL_LANES(win) & (ylo + 2 <= H - 1) & (xlo + 11 <= W)) {
-            const uchar8 b3 = convert_uchar8(3 * (cx - xlo));
+         * Needs every lane's pair within 8 pixels of the first's (its last
+         * byte 3 * 8 + 5 < 32), and 11 pixels (33 bytes) of the row. */
+        ROW_WINDOW(8u, 11);
+        if (window) {
+            const uchar8 b3 = convert_uchar8(3 * wo);
             const uchar16 i0 = (uchar16)(b3, b3 + (uchar8)(3));
             const uchar16 i1 = i0 + (uchar16)(1), i2 = i0 + (uchar16)(2);
-            /* the low half's index (high bit set: 0 from it) and the high half's */
-#define HALVES(i, lo, hi) const uchar16 hm_##i = as_uchar16(i >= (uchar16)(16)) & (uchar16)(0x80); \
-            const uchar16 lo = i | hm_##i, hi = i | (hm_##i ^ (uchar16)(0x80));
             HALVES(i0, l0, h0) HALVES(i1, l1, h1) HALVES(i2, l2, h2)
-#undef HALVES
-            __global const pix_t *row = src + (ylo * W + xlo) * 3;
+            __global const pix_t *row = src + (wylo * W + wxlo) * 3;
 #define ROW3(n, p) const uchar16 wl##n = W16AT(p), wh##n = W16AT((p) + 16);                    \
             const uchar16 rw##n##c0 = PSHUFB(wl##n, l0) | PSHUFB(wh##n, h0);                     \
             const uchar16 rw##n##c1 = PSHUFB(wl##n, l1) | PSHUFB(wh##n, h1);                     \
             const uchar16 rw##n##c2 = PSHUFB(wl##n, l2) | PSHUFB(wh##n, h2);
             ROW3(0, row) ROW3(1, row + 3 * W) ROW3(2, row + 6 * W)
 #undef ROW3
-            const char16 down = as_char16((uchar16)(convert_uchar8(dy8 != 0),
-                                                    convert_uchar8(dy8 != 0)));
+            const char16 down = as_char16((uchar16)(convert_uchar8(wdy != 0),
+                                                    convert_uchar8(wdy != 0)));
 #define TAPS(c) { const uchar16 t = select(rw0c##c, rw1c##c, down), u = select(rw1c##c, rw2c##c, down); \
                   A0_##c = TO_F(convert_int8(t.lo)); B0_##c = TO_F(convert_int8(t.hi));            \
                   A1_##c = TO_F(convert_int8(u.lo)); B1_##c = TO_F(convert_int8(u.hi)); }
@@ -897,7 +911,7 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
         }
 #else
         vi X0, Y0, X1, Y1;                           /* RGBA | RGBA */
-#ifdef RGBA_WINDOWS
+#ifdef ROW_VPERMI2
         if (rgba_window) {
             typedef struct __attribute__((packed)) { int8 v; } i256_unaligned;
 #define I8AT(p) (((__global const i256_unaligned *)(p))->v)
@@ -928,86 +942,57 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #undef BYTE_F
 #undef U32AT
 #undef U16AT
-#ifdef ROW_WINDOWS
-#undef ROW_WINDOWS
-#undef PSHUFB
-#undef W16AT
-#endif
-#ifdef RGBA_WINDOWS
-#undef RGBA_WINDOWS
-#endif
     }
-#elif DTYPE == 1 && CHANNELS == 1 && VW == 8 && defined(__ENDIAN_LITTLE__) && \
-      defined(__SSSE3__) && defined(__has_builtin) && !defined(NO_ROW_WINDOWS)
-#if __has_builtin(__builtin_ia32_pshufb128)
+#elif DTYPE == 1 && CHANNELS == 1 && defined(ROW_PSHUFB)
     /* uint16 grey: the row windows of the uint8 path with 2-byte pixels:
      * 32 bytes per row from the first lane's pixel, every lane's pair within
      * 14 pixels of it; tap a and tap b of the 8 lanes are one 16-byte result
      * each (two shuffles: one per half of the window). */
-    const int xlo = LANE(cx, 0);
-    const int ylo = min(LANE(y0, 0), LANE(y0, 7));
-    const vi dy8 = y0 - ylo;
-    const vi win = (as_uint8(cx - xlo) <= (uint8)(14u)) & (as_uint8(dy8) <= (uint8)(1u));
-    if (interior & ALL_LANES(win) & (ylo + 2 <= H - 1) & (xlo + 16 <= W)) {
-        typedef struct __attribute__((packed)) { uchar16 v; } u128_unaligned;
-#define W16AT(p) (((__global const u128_unaligned *)(p))->v)
-#define PSHUFB(w, i) as_uchar16(__builtin_ia32_pshufb128(as_char16(w), as_char16(i)))
+    ROW_WINDOW(14u, 16);
+    if (window) {
         /* byte k of lane j's pixel o_j: 2 o_j + k; tap b: + 2 */
-        const uchar8 b2 = convert_uchar8(2 * (cx - xlo));
+        const uchar8 b2 = convert_uchar8(2 * wo);
         const uchar16 ia = (uchar16)(b2, b2 + (uchar8)(1)).s08192a3b4c5d6e7f;
         const uchar16 ib = ia + (uchar16)(2);
-#define HALVES(i, lo, hi) const uchar16 hm_##i = as_uchar16(i >= (uchar16)(16)) & (uchar16)(0x80); \
-        const uchar16 lo = i | hm_##i, hi = i | (hm_##i ^ (uchar16)(0x80));
         HALVES(ia, la, ha) HALVES(ib, lb, hb)
-#undef HALVES
-        __global const uchar *row = (__global const uchar *)(src + ylo * W + xlo);
+        __global const uchar *row = (__global const uchar *)(src + wylo * W + wxlo);
 #define ROW2(n, p) const uchar16 wl##n = W16AT(p), wh##n = W16AT((p) + 16);                    \
         const uchar16 ta##n = PSHUFB(wl##n, la) | PSHUFB(wh##n, ha);                           \
         const uchar16 tb##n = PSHUFB(wl##n, lb) | PSHUFB(wh##n, hb);
         ROW2(0, row) ROW2(1, row + 2 * W) ROW2(2, row + 4 * W)
 #undef ROW2
-        const short8 down = convert_short8(dy8 != 0);
+        const short8 down = convert_short8(wdy != 0);
         A0_0 = TO_F(convert_int8(select(as_ushort8(ta0), as_ushort8(ta1), down)));
         B0_0 = TO_F(convert_int8(select(as_ushort8(tb0), as_ushort8(tb1), down)));
         A1_0 = TO_F(convert_int8(select(as_ushort8(ta1), as_ushort8(ta2), down)));
         B1_0 = TO_F(convert_int8(select(as_ushort8(tb1), as_ushort8(tb2), down)));
-#undef PSHUFB
-#undef W16AT
     } else
-#endif
     {
         FOR_LANES(GATHER)
     }
-#elif DTYPE == 2 && CHANNELS == 1 && VW == 8 && defined(__AVX512VL__) && \
-      defined(__has_builtin) && !defined(NO_ROW_WINDOWS)
-#if __has_builtin(__builtin_ia32_vpermi2varps256)
+#elif DTYPE == 2 && CHANNELS == 1 && defined(ROW_VPERMI2)
     /* float32 grey, AVX-512VL: 16 floats (two 32-byte loads) of each of three
      * rows from the first lane's pixel, every lane's pair within 14 pixels of
      * it; tap a and tap b of the 8 lanes are one two-source permute each
      * (vpermi2ps) per row. */
-    const int xlo = LANE(cx, 0);
-    const int ylo = min(LANE(y0, 0), LANE(y0, 7));
-    const vi dy8 = y0 - ylo;
-    const vi o8 = cx - xlo;
-    const vi win = (as_uint8(o8) <= (uint8)(14u)) & (as_uint8(dy8) <= (uint8)(1u));
-    if (interior & ALL_LANES(win) & (ylo + 2 <= H - 1) & (xlo + 16 <= W)) {
+    ROW_WINDOW(14u, 16);
+    if (window) {
         typedef struct __attribute__((packed)) { float8 v; } f256_unaligned;
 #define F8AT(p) (((__global const f256_unaligned *)(p))->v)
-        __global const float *row = src + ylo * W + xlo;
-        const vi o1 = o8 + 1;
+        __global const float *row = src + wylo * W + wxlo;
+        const vi o1 = wo + 1;
 #define ROWF(n, p) const float8 wl##n = F8AT(p), wh##n = F8AT((p) + 8);                        \
-        const float8 ta##n = __builtin_ia32_vpermi2varps256(wl##n, o8, wh##n);                 \
+        const float8 ta##n = __builtin_ia32_vpermi2varps256(wl##n, wo, wh##n);                 \
         const float8 tb##n = __builtin_ia32_vpermi2varps256(wl##n, o1, wh##n);
         ROWF(0, row) ROWF(1, row + W) ROWF(2, row + 2 * W)
 #undef ROWF
 #undef F8AT
-        const vi down = dy8 != 0;
+        const vi down = wdy != 0;
         A0_0 = select(ta0, ta1, down);
         B0_0 = select(tb0, tb1, down);
         A1_0 = select(ta1, ta2, down);
         B1_0 = select(tb1, tb2, down);
     } else
-#endif
     {
         FOR_LANES(GATHER)
     }

@@ -117,6 +117,21 @@ def assert_matches_cpu(got, und, image) -> None:
     assert d.max() <= tol, f"max |diff| {d.max()} at {np.unravel_index(d.argmax(), d.shape)}"
 
 
+def read_frames(path) -> list:
+    """Every frame ``cv2.VideoCapture`` decodes from ``path``, in order."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    out = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        out.append(f)
+    cap.release()
+    return out
+
+
 # ------------------------------------------------------------------ processes
 def env(**extra) -> dict:
     e = dict(os.environ)

@@ -36,8 +36,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _fault_helpers import (NO_PYOPENCL, SLOW_FRAMES, SLOW_FSYNC, DeviceBudget, FullDisk,  # noqa: E402
-                            assert_matches_cpu, cli, cli_command, env, file_size_limit, tally,
-                            textured, tiny_calibration)
+                            assert_matches_cpu, cli, cli_command, env, file_size_limit,
+                            read_frames, tally, textured, tiny_calibration)
 
 from unbend.calib.calfile import save_calibration  # noqa: E402
 from unbend.cli.main import main  # noqa: E402
@@ -81,18 +81,6 @@ def temps(root: Path) -> list:
 
 def decode(path) -> np.ndarray:
     return cv2.imdecode(np.fromfile(str(path), np.uint8), cv2.IMREAD_UNCHANGED)
-
-
-def read_frames(path) -> list:
-    cap = cv2.VideoCapture(str(path))
-    out = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        out.append(f)
-    cap.release()
-    return out
 
 
 def one_line_error(r, verb: str) -> str:

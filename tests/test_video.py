@@ -9,6 +9,7 @@ MJPG (stated at the comparison).
 from __future__ import annotations
 
 import json
+import sys
 import threading
 from pathlib import Path
 
@@ -16,13 +17,16 @@ import cv2
 import numpy as np
 import pytest
 
-from unbend.calib.calfile import Calibration, save_calibration
-from unbend.calib.model import BrownModel, Gain
-from unbend.cli.main import main
-from unbend.host.engine import Undistorter
-from unbend.workflows import video as V
-from unbend.workflows.batch import TEMP_SUFFIX, OutputError
-from unbend.workflows.video import VideoError, VideoInterrupted, correct_video
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _fault_helpers import read_frames  # noqa: E402
+
+from unbend.calib.calfile import Calibration, save_calibration  # noqa: E402
+from unbend.calib.model import BrownModel, Gain  # noqa: E402
+from unbend.cli.main import main  # noqa: E402
+from unbend.host.engine import Undistorter  # noqa: E402
+from unbend.workflows import video as V  # noqa: E402
+from unbend.workflows.batch import TEMP_SUFFIX, OutputError  # noqa: E402
+from unbend.workflows.video import VideoError, VideoInterrupted, correct_video  # noqa: E402
 
 W, H, N, FPS = 96, 64, 20, 25.0
 
@@ -47,18 +51,6 @@ def frame(i: int) -> np.ndarray:
     disc = (xx - 20 - 2.5 * i) ** 2 + (yy - 32) ** 2 < 100
     f[disc] = (230, 200, 40)
     return cv2.GaussianBlur(np.clip(f, 0, 255).astype(np.uint8), (0, 0), 0.8)
-
-
-def read_all(path) -> list:
-    cap = cv2.VideoCapture(str(path))
-    out = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        out.append(f)
-    cap.release()
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +79,7 @@ def engine(device):
 @pytest.fixture(scope="module")
 def reference(clip, engine) -> list:
     """The per-image engine on each decoded input frame."""
-    return [engine(f) for f in read_all(clip)]
+    return [engine(f) for f in read_frames(clip)]
 
 
 def no_temps(d: Path) -> bool:
@@ -101,7 +93,7 @@ def test_lossless_output_matches_engine_exactly(clip, tmp_path, engine, referenc
     assert rep.stopped == "end" and rep.message is None and rep.output_written
     assert rep.frames == N and rep.dropped == 0 and rep.expected_frames == N
     assert rep.fps_in == FPS and rep.fps_out == FPS
-    got = read_all(out)
+    got = read_frames(out)
     assert len(got) == N
     for i, (g, r) in enumerate(zip(got, reference)):
         np.testing.assert_array_equal(g, r, err_msg=f"frame {i}")
@@ -122,7 +114,7 @@ def test_cli_mjpg_output_within_codec_tolerance(clip, tmp_path, calfile, device,
     cap = cv2.VideoCapture(str(out))
     assert cap.get(cv2.CAP_PROP_FPS) == FPS          # frame rate kept from the input
     cap.release()
-    got = read_all(out)
+    got = read_frames(out)
     assert len(got) == N
     for i, (g, r) in enumerate(zip(got, reference)):
         # MJPG (4:2:0 chroma, default quality) re-encodes the corrected frame: tolerance is
@@ -154,7 +146,7 @@ def test_baseline_with_output_leaves_only_the_output(clip, tmp_path, engine):
     assert rep.baseline["frames"] == 7 and rep.baseline["stages"]["encode"]["frames"] == 7
     assert rep.ratio > 0
     assert [p.name for p in tmp_path.iterdir()] == ["b.avi"]
-    assert len(read_all(out)) == 7
+    assert len(read_frames(out)) == 7
 
 
 # ---------------------------------------------------------------- errors
@@ -249,7 +241,7 @@ def test_stalled_stream_stops_with_message_and_playable_output(tmp_path, engine,
         cap.release_event.set()
     assert rep.stopped == "stalled" and "no frame from the source for 0.5 s" in rep.message
     assert rep.frames == 5 and rep.output_written
-    assert len(read_all(out)) == 5                  # released: playable
+    assert len(read_frames(out)) == 5                  # released: playable
     assert no_temps(tmp_path)
 
 
@@ -281,5 +273,5 @@ def test_ctrl_c_drains_and_releases(clip, tmp_path, engine):
         correct_video(clip, CAL, out, codec="MJPG", undistorter=Interrupting(engine))
     rep = ei.value.report
     assert rep.stopped == "interrupted" and rep.frames == 5 and rep.output_written
-    assert len(read_all(out)) == 5
+    assert len(read_frames(out)) == 5
     assert no_temps(tmp_path)

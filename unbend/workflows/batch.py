@@ -397,18 +397,23 @@ def clean_stale_probes(outdir) -> list:
     """Delete the probe files (``.unbend-probe.<random>.unbend-tmp``, see
     :func:`check_output_dir`) a run killed while probing left in ``outdir``.
     Returns the paths removed."""
-    removed = []
     try:
         entries = list(os.scandir(outdir))
     except OSError:
-        return removed
-    for e in entries:
-        if e.name.startswith(_PROBE_PREFIX) and e.name.endswith(TEMP_SUFFIX):
-            try:
-                os.unlink(e.path)
-                removed.append(e.path)
-            except OSError:
-                pass
+        return []
+    return _unlink_all(e.path for e in entries
+                       if e.name.startswith(_PROBE_PREFIX) and e.name.endswith(TEMP_SUFFIX))
+
+
+def _unlink_all(paths) -> list:
+    """Delete ``paths``, skipping those that cannot be; returns those deleted."""
+    removed = []
+    for path in paths:
+        try:
+            os.unlink(path)
+            removed.append(path)
+        except OSError:
+            pass
     return removed
 
 
@@ -432,10 +437,6 @@ def temp_stem(final: str) -> str:
     return f"{head}~{digest}"
 
 
-def _is_temp_of(name: str, final: str) -> bool:
-    return name.startswith("." + temp_stem(final) + ".") and name.endswith(TEMP_SUFFIX)
-
-
 def clean_stale_temps(outputs: Iterable) -> list:
     """Delete temporary files a killed run left next to these outputs
     (``.<name>.<random>.unbend-tmp``); one directory listing per directory.
@@ -451,20 +452,17 @@ def clean_stale_temps(outputs: Iterable) -> list:
         except OSError:
             continue
         stems = {temp_stem(n) for n in names}
-        for e in entries:
-            n = e.name
-            if not n.endswith(TEMP_SUFFIX) or not n.startswith("."):
-                continue
-            # ".<temp_stem(final)>.<8 random chars>.unbend-tmp"
-            stem = n[1:-len(TEMP_SUFFIX)]
-            final = stem.rsplit(".", 1)[0] if "." in stem else ""
-            if final in stems:
-                try:
-                    os.unlink(e.path)
-                    removed.append(e.path)
-                except OSError:
-                    pass
+        removed += _unlink_all(e.path for e in entries if _temp_stem_of(e.name) in stems)
     return removed
+
+
+def _temp_stem_of(name: str):
+    """``temp_stem(final)`` of a temporary name ``.<temp_stem>.<random>.unbend-tmp``;
+    None for other names."""
+    if not name.endswith(TEMP_SUFFIX) or not name.startswith("."):
+        return None
+    stem = name[1:-len(TEMP_SUFFIX)]
+    return stem.rsplit(".", 1)[0] if "." in stem else ""
 
 
 # ------------------------------------------------------------------ per file

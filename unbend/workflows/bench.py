@@ -465,6 +465,8 @@ def kernel_ops_per_pixel(und) -> dict:
     from undistort.cl's expressions (each add, multiply, divide, compare,
     select and conversion one lane operation; square roots and atan2 one
     each, so the count is a lower bound; per-row scalar work left out).
+    The tap unpacking is counted for the per-lane loads; the x86 row
+    windows (undistort.cl) replace it by a few shuffles per 8 pixels.
     Brown calibrations only (None for OpenCV ones)."""
     if und.inverse is None:
         return None

@@ -222,6 +222,8 @@ def test_kernel_op_count_follows_the_kernel_shape(device):
     gained = BrownModel(fwd.centre, fwd.radial, fwd.tangential, Gain("conic", {"b": 1.01, "alpha": 0.2}))
     assert ops(gained, refine=1)["coordinates"] > o1["coordinates"]
     assert B._brown_ops(3, 2, "none", True) - B._brown_ops(2, 2, "none", True) == 4
+    assert B._newton_ops(3, 2, "none") - B._newton_ops(2, 2, "none") == 4
+    assert B._newton_ops(3, 2, "none") < B._newton_ops(3, 3, "none")
 
 
 def test_bench_cli_rejects_bad_options(capsys):

@@ -613,3 +613,66 @@ def test_row_windows_match_the_per_lane_loads(device, monkeypatch, channels, dty
                 & np.all((gy - ylo[..., None] >= 0) & (gy - ylo[..., None] <= 1), axis=-1)
                 & (ylo + 2 <= h - 1) & (gx[..., 0] + room <= w))
         assert 0.0 < fits.mean() < 1.0, fits.mean()
+
+
+def _strong_calibration(w=203, h=117, gain=None, tangential=(4e-3, -3e-3)):
+    L = 0.5 * math.hypot(w, h)
+    return Calibration((w, h), BrownModel((w / 2 + 9.3, h / 2 - 5.1), (0.35 / L ** 2, 0.1 / L ** 4),
+                                          tuple(t / L ** (1 if i < 2 else 2 * i - 1)
+                                                for i, t in enumerate(tangential)),
+                                          gain or Gain.unity("none")))
+
+
+#: 4 float32 ulps of a position below 256 px
+ULPS_4 = 4 * float(np.spacing(np.float32(255.0)))
+
+
+def _close_maps(a, b, tol_px):
+    d = max(float(np.abs(a[0] - b[0]).max()), float(np.abs(a[1] - b[1]).max()))
+    assert d <= tol_px, d
+    return d
+
+
+@pytest.mark.parametrize("channels,dtype", [(1, np.uint8), (3, np.uint8), (4, np.float32)])
+def test_sixteen_pixels_per_item_match_eight(device, monkeypatch, channels, dtype):
+    """CPU work items do 16 pixels (on AVX-512 the coordinate function on all
+    16 as one float16); built for 8 pixels per item instead, the source
+    positions agree within 4 float32 ulps (at 128-256 px one ulp is 1.5e-5
+    px) and the outputs within the 1-LSB tolerance, on a width that is not a
+    multiple of 16 (the last item is clamped)."""
+    cal = _strong_calibration()
+    wide = Undistorter(cal, channels=channels, dtype=dtype, refine=1, framing="fill", device=device)
+    monkeypatch.setattr(engine_mod, "CPU_PIXELS_PER_ITEM", 8)
+    narrow = Undistorter(cal, channels=channels, dtype=dtype, refine=1, framing="fill", device=device)
+    if wide.vector_width == 8:
+        assert (wide.pixels_per_item, narrow.pixels_per_item) == (16, 8)
+    _close_maps(wide.maps(), narrow.maps(), ULPS_4)
+    img = textured((117, 203) + (() if channels == 1 else (channels,)), dtype, seed=9)
+    a, b = wide(img), narrow(img)
+    if dtype == np.float32:
+        assert np.abs(a - b).max() <= 1e-4
+    else:
+        assert np.abs(a.astype(int) - b.astype(int)).max() <= 1
+
+
+@pytest.mark.parametrize("lens", ["plain", "p3", "gain"])
+def test_written_out_newton_step_matches_the_generic_one(device, monkeypatch, lens):
+    """The Newton step written out for the common forward model (radial, P1 P2,
+    no gain) gives the source positions of the generic step (brown_eval with
+    its Jacobian, selected by -DGENERIC_NEWTON) within 4 float32 ulps of the
+    position (other rounding, the same arithmetic); models the
+    written-out step does not cover build the generic one either way."""
+    kw = {"plain": {}, "p3": {"tangential": (4e-3, -3e-3, 0.02)},
+          "gain": {"gain": Gain("conic", {"b": 1.02, "alpha": 0.3})}}[lens]
+    cal = _strong_calibration(**kw)
+    for refine in (1, 2):
+        fast = Undistorter(cal, refine=refine, device=device)
+        real = engine_mod.get_program
+        with monkeypatch.context() as m:
+            m.setattr(engine_mod, "get_program",
+                      lambda ctx, src, opts=(): real(ctx, src, list(opts) + ["-DGENERIC_NEWTON=1"]))
+            generic = Undistorter(cal, refine=refine, device=device)
+        d = _close_maps(fast.maps(), generic.maps(), ULPS_4)
+        if lens != "plain":
+            assert d == 0.0          # the same code path
+        assert fast.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX

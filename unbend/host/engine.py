@@ -65,6 +65,10 @@ MAX_TERMS = 9
 #: output pixels per work item along x (one OpenCL vector) on CPU devices / others
 CPU_VECTOR_WIDTH = 8
 GPU_VECTOR_WIDTH = 1
+#: output pixels per work item along x on CPU devices with 8-wide vectors (the
+#: kernel's PPW: two vectors; on AVX-512 the coordinate function does all 16
+#: as one float16, measured about 20 % off the 1080p gray8 kernel)
+CPU_PIXELS_PER_ITEM = 16
 #: work-group shape (work items along x, rows)
 LOCAL_SIZE = (16, 4)
 #: Map ALLOC_HOST_PTR buffers and copy with NumPy instead of clEnqueueCopy,
@@ -74,7 +78,7 @@ USE_ZERO_COPY = False
 
 _SOURCE = "undistort.cl"
 _auto_lock = threading.Lock()
-_auto_cache: dict = {}       # (device, models, size, scale, stride, VW) -> (refine, mapping_error)
+_auto_cache: dict = {}       # (device, models, size, scale, stride, VW, PPW) -> (refine, mapping_error)
 _ref_cache: dict = {}        # (forward, inverse, size, scale, stride) -> (rx, ry, ok)
 
 
@@ -263,6 +267,10 @@ class Undistorter:
         while vw > w:
             vw //= 2
         self.vector_width = vw if vw in (1, 4, 8) else 1
+        ppw = CPU_PIXELS_PER_ITEM if self.device.type & cl.device_type.CPU else 1
+        #: output pixels per work item (a multiple of vector_width)
+        self.pixels_per_item = ppw if (self.vector_width == 8 and ppw == 16 and w >= 16) \
+            else self.vector_width
         self._check_device_memory()
         self._base_defines = self._geometry_defines()
         if self.opencv is not None:
@@ -338,7 +346,8 @@ class Undistorter:
     def _geometry_defines(self) -> dict:
         w, h = self.size
         if self.opencv is not None:
-            d = {"DTYPE": DTYPES[self.dtype], "CHANNELS": self.channels, "VW": self.vector_width}
+            d = {"DTYPE": DTYPES[self.dtype], "CHANNELS": self.channels, "VW": self.vector_width,
+                 "PPW": self.pixels_per_item}
             d.update(codegen.opencv_defines(self.opencv))
             return d
         L = self.length
@@ -352,7 +361,7 @@ class Undistorter:
             "HAS_SCALE": int(s != 1.0), "SM1": 1.0 / s - 1.0,
             "DCX": (cx - icx) / L, "DCY": (cy - icy) / L,
             "DTYPE": DTYPES[self.dtype], "CHANNELS": self.channels,
-            "VW": self.vector_width,
+            "VW": self.vector_width, "PPW": self.pixels_per_item,
         }
         d.update(codegen.model_defines("INV", self.inverse.normalised(L)))
         d.update(codegen.model_defines("FWD", self.forward.normalised(L)))
@@ -373,7 +382,8 @@ class Undistorter:
 
     def _auto_key(self):
         return (self.device.int_ptr, _model_key(self.forward), _model_key(self.inverse),
-                self.size, self.scale, _check_stride(self.size), self.vector_width)
+                self.size, self.scale, _check_stride(self.size), self.vector_width,
+                self.pixels_per_item)
 
     def _auto_refine(self):
         key = self._auto_key()
@@ -451,11 +461,12 @@ class Undistorter:
         return map_x, map_y
 
     def _launch_size(self):
-        """(global, local) sizes: VW pixels per work item, rounded up to whole
+        """(global, local) sizes: PPW pixels per work item, rounded up to whole
         work-groups (the kernel clamps, so extra items redo edge pixels)."""
         w, h = self.size
         lx, ly = LOCAL_SIZE
-        gx = (w + self.vector_width - 1) // self.vector_width
+        ppw = self.pixels_per_item
+        gx = (w + ppw - 1) // ppw
         lx = min(lx, gx)
         ly = min(ly, h)
         return ((gx + lx - 1) // lx * lx, (h + ly - 1) // ly * ly), (lx, ly)
@@ -596,6 +607,7 @@ class Undistorter:
             "mapping_error": self.mapping_error,
             "zero_copy": self.zero_copy,
             "vector_width": self.vector_width,
+            "pixels_per_item": self.pixels_per_item,
             "memory_bytes": int(getattr(self, "_buffer_bytes", 0)),
         }
 

@@ -21,9 +21,11 @@
  * OpenCV's own closed form (initUndistortRectifyMap), evaluated exactly (no
  * fitted inverse, no Newton steps, no framing scale: new_K frames the output).
  *
- * Each work item computes VW consecutive output pixels of one row as one
- * OpenCL vector (VW = 1 on GPUs, 8 on CPUs).  Explicit vectors because
- * PoCL's work-group vectoriser gives up on this kernel (LLVM's SLP pass
+ * Each work item computes PPW consecutive output pixels of one row, VW at a
+ * time as one OpenCL vector (PPW = VW = 1 on GPUs; on CPUs VW = 8, PPW = 16,
+ * and on AVX-512 the coordinate function on all 16 at once, see CW).
+ * Explicit vectors because PoCL's work-group vectoriser gives up on this
+ * kernel (LLVM's SLP pass
  * pairs the x and y arithmetic into 2-wide vectors first, and the loop
  * vectoriser then refuses the work-item loop).  The per-row terms (y) are
  * scalars.  The coordinate function (source_offset) is the same for both
@@ -52,7 +54,7 @@
 #define REFINE 0             /* Newton steps on the forward model: 0, 1, 2 */
 #endif
 #ifndef VW
-#define VW 1                 /* output pixels per work item (one vector), along x: 1, 4 or 8
+#define VW 1                 /* output pixels per sampler call (one vector), along x: 1, 4 or 8
                                 (16 crashes PoCL on AVX2: the 512-bit vector ABI);
                                 the image width must be at least VW */
 #endif
@@ -390,7 +392,9 @@ typedef int vi;
 #define LANES ((int8)(0, 1, 2, 3, 4, 5, 6, 7))
 #define LANE(v, i) ((v).s##i)
 #define FOR_LANES(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7)
-#define ALL_LANES(m) ((m).s0 & (m).s1 & (m).s2 & (m).s3 & (m).s4 & (m).s5 & (m).s6 & (m).s7)
+/* lanes are 0 or -1: all set iff the 8 bytes of their narrowing are; one
+ * test instead of seven ANDs of extracted lanes (measured 4-6 % of the kernel) */
+#define ALL_LANES(m) (as_ulong(convert_char8(m)) == 0xFFFFFFFFFFFFFFFFUL)
 #else
 #error "VW must be 1, 4 or 8"
 #endif
@@ -401,23 +405,91 @@ typedef XCAT2(int, VSUF) vi;
 #define TO_F(x) XCAT2(convert_float, VSUF)(x)
 #define TO_I(x) XCAT2(convert_int, VSUF)(x)     /* rounds towards zero */
 
+/* A work item does PPW pixels: VW, or 2 VW on CPUs.  The coordinate function
+ * works on CW lanes: with PPW = 16 on AVX-512 CPUs, all 16 source positions
+ * as one float16 (one zmm instruction where float8 is one ymm: the coordinate
+ * function is arithmetic bound, measured 20 % of the gray8 kernel), sampled
+ * as two halves of 8; elsewhere CW = VW, once per VW pixels. */
+#ifndef PPW
+#define PPW VW               /* output pixels per work item along x: VW or 2 VW */
+#endif
+#if PPW != VW && PPW != 2 * VW
+#error "PPW must be VW or 2 VW"
+#endif
+#ifndef CW
+#if PPW == 16 && VW == 8 && defined(__AVX512F__) && !defined(NO_WIDE_COORDS)
+#define CW 16                /* float16 is one zmm register */
+#else
+#define CW VW                /* elsewhere VW lanes at a time (float16 built-ins are calls
+                                with 512-bit vector arguments, which crash PoCL on AVX2) */
+#endif
+#endif
+#if CW == VW
+typedef vf cf;
+typedef vi ci;
+#define CSUF VSUF
+#define CLANES LANES
+#elif CW == 16 && VW == 8 && PPW == 16
+typedef float16 cf;
+typedef int16 ci;
+#define CSUF 16
+#define CLANES ((int16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
+#else
+#error "CW must be VW, or 16 with VW 8 and PPW 16"
+#endif
+#define CTO_F(x) XCAT2(convert_float, CSUF)(x)
+
+/* RECIP(x): 1 / x to within about 1 ulp for the Newton step's 1 / det, where
+ * a correctly rounded division is not needed (det is near 1 and scales a
+ * correction of at most a few pixels).  x86: the hardware estimate
+ * (rcp14ps on AVX-512, 2^-14; rcpps, 2^-12) and one Newton-Raphson step
+ * r (2 - x r), about 6x cheaper than vdivps zmm; elsewhere 1.0f / x. */
+#if defined(__has_builtin) && !defined(NO_FAST_RECIP)
+#if CW == 16 && defined(__AVX512F__)
+#if __has_builtin(__builtin_ia32_rcp14ps512_mask)
+#define RCP_ESTIMATE(x) __builtin_ia32_rcp14ps512_mask((x), (cf)(0.0f), (ushort)0xffff)
+#endif
+#elif CW == 8 && defined(__AVX512VL__)
+#if __has_builtin(__builtin_ia32_rcp14ps256_mask)
+#define RCP_ESTIMATE(x) __builtin_ia32_rcp14ps256_mask((x), (cf)(0.0f), (uchar)0xff)
+#endif
+#elif CW == 8 && defined(__AVX__)
+#if __has_builtin(__builtin_ia32_rcpps256)
+#define RCP_ESTIMATE(x) __builtin_ia32_rcpps256(x)
+#endif
+#elif CW == 4 && defined(__SSE__)
+#if __has_builtin(__builtin_ia32_rcpps)
+#define RCP_ESTIMATE(x) __builtin_ia32_rcpps(x)
+#endif
+#endif
+#endif
+#ifdef RCP_ESTIMATE
+INLINE cf RECIP(const cf x)
+{
+    const cf r = RCP_ESTIMATE(x);
+    return r + r * (1.0f - x * r);
+}
+#else
+#define RECIP(x) (1.0f / (x))
+#endif
+
 /* ------------------------------------------------------------- the model */
 
 /* Angular gain f(theta) of Gain.evaluate at normalised (x, y), r2 = x^2 + y^2.
  * Returns f; with jac, also (df/dx, df/dy) = df/dtheta * (-y, x) / r2 (0 at r = 0).
  * conic and sine use cos t, sin t from the direction (no atan2); zero- and
  * first-order need t itself: t = atan2(y, x) - alpha wrapped to [0, 2 pi). */
-INLINE vf gain_eval(const int kind, const float ga, const float gb, const float gc,
+INLINE cf gain_eval(const int kind, const float ga, const float gb, const float gc,
                     const float galpha, const float gca, const float gsa,
-                    const vf x, const vf y, const vf r2, const int jac, vf *dfx, vf *dfy)
+                    const cf x, const cf y, const cf r2, const int jac, cf *dfx, cf *dfy)
 {
-    vf f = 1.0f, df = 0.0f;
+    cf f = 1.0f, df = 0.0f;
     if (kind == 1 || kind == 4) {
-        const vi nz = r2 > 0.0f;
-        const vf ir = 1.0f / sqrt(nz ? r2 : 1.0f);
-        const vf cx = nz ? x * ir : 1.0f, sy = nz ? y * ir : 0.0f;     /* cos, sin theta */
-        const vf ct = cx * gca + sy * gsa;                             /* cos t */
-        const vf st = sy * gca - cx * gsa;                             /* sin t */
+        const ci nz = r2 > 0.0f;
+        const cf ir = 1.0f / sqrt(nz ? r2 : 1.0f);
+        const cf cx = nz ? x * ir : 1.0f, sy = nz ? y * ir : 0.0f;     /* cos, sin theta */
+        const cf ct = cx * gca + sy * gsa;                             /* cos t */
+        const cf st = sy * gca - cx * gsa;                             /* sin t */
         if (kind == 1) {
             f = sqrt(ct * ct + (gb * gb) * st * st);
             if (jac) df = f > 0.0f ? (gb * gb - 1.0f) * st * ct / f : 0.0f;
@@ -426,20 +498,20 @@ INLINE vf gain_eval(const int kind, const float ga, const float gb, const float 
             if (jac) df = ga * ct;
         }
     } else if (kind == 2 || kind == 3) {
-        vf t = atan2(y, x) - galpha;
+        cf t = atan2(y, x) - galpha;
         t = t < 0.0f ? t + TWO_PI_F : t;
         t = t < 0.0f ? t + TWO_PI_F : t;
         if (kind == 2) {
             f = ga * (t * t - TWO_PI_F * t) + gb;
             if (jac) df = ga * (2.0f * t - TWO_PI_F);
         } else {
-            const vf tb = t - gb, tp = t - TWO_PI_F;
+            const cf tb = t - gb, tp = t - TWO_PI_F;
             f = ga * t * tb * tp + gc;
             if (jac) df = ga * (tb * tp + t * tp + t * tb);
         }
     }
     if (jac) {
-        const vf inv = r2 > 0.0f ? 1.0f / r2 : 0.0f;
+        const cf inv = r2 > 0.0f ? 1.0f / r2 : 0.0f;
         *dfx = -df * y * inv;
         *dfy = df * x * inv;
     }
@@ -449,19 +521,22 @@ INLINE vf gain_eval(const int kind, const float ga, const float gb, const float 
 /* Displacement (ox, oy) of a normalised Brown model with gain (Eq 6-1) at
  * (x, y); with jac also the Jacobian of (x, y) -> (x + ox, y + oy), exactly as
  * BrownModel.apply_with_jacobian.  nr, nt, k, p and the gain are
- * compile-time constants at every call, so the loops unroll and fold. */
-INLINE void brown_eval(const vf x, const vf y,
+ * compile-time constants at every call, so the loops unroll and fold.  Terms
+ * of absent parts (no gain, no P3...) are left out rather than multiplied by
+ * a constant 0, which the compiler may not fold (x * 0 is not 0 for inf or
+ * NaN): the no-gain, P1 P2 case is the hot one and costs about half. */
+INLINE void brown_eval(const cf x, const cf y,
                        const int nr, const float *k, const int nt, const float *p,
                        const int gk, const float ga, const float gb, const float gc,
                        const float galpha, const float gca, const float gsa,
-                       const int jac, vf *ox, vf *oy, vf *jxx, vf *jxy, vf *jyx, vf *jyy)
+                       const int jac, cf *ox, cf *oy, cf *jxx, cf *jxy, cf *jyx, cf *jyy)
 {
-    const vf r2 = x * x + y * y;
-    vf dx = 0.0f, dy = 0.0f;
-    vf axx = 1.0f, axy = 0.0f, ayx = 0.0f, ayy = 1.0f;
+    const cf r2 = x * x + y * y;
+    cf dx = 0.0f, dy = 0.0f;
+    cf axx = 1.0f, axy = 0.0f, ayx = 0.0f, ayy = 1.0f;
     if (nr > 0) {
         const int top = nr > 0 ? nr - 1 : 0;
-        vf R = k[top], dR = (float)nr * k[top];
+        cf R = k[top], dR = (float)nr * k[top];
         for (int i = nr - 2; i >= 0; --i)
             R = R * r2 + k[i];
         R = R * r2;                                        /* sum K_i r^2i */
@@ -469,45 +544,63 @@ INLINE void brown_eval(const vf x, const vf y,
             for (int i = nr - 2; i >= 0; --i)
                 dR = dR * r2 + (float)(i + 1) * k[i];      /* dR / d(r^2) */
         }
-        vf dgx = 0.0f, dgy = 0.0f;
-        const vf g = gk ? gain_eval(gk, ga, gb, gc, galpha, gca, gsa, x, y, r2, jac, &dgx, &dgy)
-                        : (vf)(1.0f);
-        const vf gR = g * R;
-        dx = x * gR;
-        dy = y * gR;
-        if (jac) {
-            const vf g2dR = 2.0f * g * dR;
-            axx += gR + x * (R * dgx + g2dR * x);
-            axy += x * (R * dgy + g2dR * y);
-            ayx += y * (R * dgx + g2dR * x);
-            ayy += gR + y * (R * dgy + g2dR * y);
+        if (gk) {
+            cf dgx = 0.0f, dgy = 0.0f;
+            const cf g = gain_eval(gk, ga, gb, gc, galpha, gca, gsa, x, y, r2, jac, &dgx, &dgy);
+            const cf gR = g * R;
+            dx = x * gR;
+            dy = y * gR;
+            if (jac) {
+                const cf g2dR = 2.0f * g * dR;
+                axx += gR + x * (R * dgx + g2dR * x);
+                axy += x * (R * dgy + g2dR * y);
+                ayx += y * (R * dgx + g2dR * x);
+                ayy += gR + y * (R * dgy + g2dR * y);
+            }
+        } else {
+            dx = x * R;
+            dy = y * R;
+            if (jac) {                                     /* symmetric: axy = ayx */
+                const cf hx = 2.0f * dR * x, hy = 2.0f * dR * y;
+                axx += R + hx * x;
+                axy = hx * y;
+                ayx = axy;
+                ayy += R + hy * y;
+            }
         }
     }
     if (nt >= 2) {
-        vf S = 1.0f, dS = 0.0f;
+        const float p1 = p[0], p2 = p[1];
+        const cf xy = x * y;
+        const cf tx = p1 * (r2 + 2.0f * x * x) + (2.0f * p2) * xy;
+        const cf ty = (2.0f * p1) * xy + p2 * (r2 + 2.0f * y * y);
         if (nt > 2) {
             const int top = nt > 2 ? nt - 1 : 2;
-            vf acc = p[top];
-            dS = (float)(nt - 2) * p[top];
+            cf acc = p[top], dS = (float)(nt - 2) * p[top];
             for (int j = nt - 2; j >= 2; --j)
                 acc = acc * r2 + p[j];
-            S = 1.0f + acc * r2;
+            const cf S = 1.0f + acc * r2;
+            dx += tx * S;
+            dy += ty * S;
             if (jac) {
                 for (int j = nt - 2; j >= 2; --j)
                     dS = dS * r2 + (float)(j - 1) * p[j];
+                const cf cross = ((2.0f * p1) * y + (2.0f * p2) * x) * S;
+                axx += ((6.0f * p1) * x + (2.0f * p2) * y) * S + 2.0f * tx * dS * x;
+                axy += cross + 2.0f * tx * dS * y;
+                ayx += cross + 2.0f * ty * dS * x;
+                ayy += ((2.0f * p1) * x + (6.0f * p2) * y) * S + 2.0f * ty * dS * y;
             }
-        }
-        const float p1 = p[0], p2 = p[1];
-        const vf tx = p1 * (r2 + 2.0f * x * x) + 2.0f * p2 * x * y;
-        const vf ty = 2.0f * p1 * x * y + p2 * (r2 + 2.0f * y * y);
-        dx += tx * S;
-        dy += ty * S;
-        if (jac) {
-            const vf cross = (2.0f * p1 * y + 2.0f * p2 * x) * S;
-            axx += (6.0f * p1 * x + 2.0f * p2 * y) * S + 2.0f * tx * dS * x;
-            axy += cross + 2.0f * tx * dS * y;
-            ayx += cross + 2.0f * ty * dS * x;
-            ayy += (2.0f * p1 * x + 6.0f * p2 * y) * S + 2.0f * ty * dS * y;
+        } else {
+            dx += tx;
+            dy += ty;
+            if (jac) {
+                const cf cross = (2.0f * p1) * y + (2.0f * p2) * x;
+                axx += (6.0f * p1) * x + (2.0f * p2) * y;
+                axy += cross;
+                ayx += cross;
+                ayy += (2.0f * p1) * x + (6.0f * p2) * y;
+            }
         }
     }
     *ox = dx;
@@ -532,30 +625,30 @@ INLINE void brown_eval(const vf x, const vf y,
  *   [(X, Y, W) = T (xd, yd, 1), xd = X / W, yd = Y / W  (W == 0: no division)]  (TILT)
  *   source = (fx xd + cx, fy yd + cy)
  * The y terms are per row (scalars). */
-INLINE void source_offset(const vi u, const int v, vf *bx, vf *by)
+INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
 {
-    const vf fu = TO_F(u);
-    const vf x = fu * OCV_IFX + OCV_OX;
+    const cf fu = CTO_F(u);
+    const cf x = fu * OCV_IFX + OCV_OX;
     const float y = (float)v * OCV_IFY + OCV_OY;          /* per row */
     const float y2 = y * y;
-    const vf x2 = x * x;
-    const vf r2 = x2 + y2;
-    vf kr = 1.0f + r2 * (OCV_K1 + r2 * (OCV_K2 + r2 * OCV_K3));
+    const cf x2 = x * x;
+    const cf r2 = x2 + y2;
+    cf kr = 1.0f + r2 * (OCV_K1 + r2 * (OCV_K2 + r2 * OCV_K3));
 #if RATIONAL
     kr = kr / (1.0f + r2 * (OCV_K4 + r2 * (OCV_K5 + r2 * OCV_K6)));
 #endif
-    const vf xy2 = 2.0f * x * y;
-    vf xd = x * kr + OCV_P1 * xy2 + OCV_P2 * (r2 + 2.0f * x2);
-    vf yd = y * kr + OCV_P1 * (r2 + 2.0f * y2) + OCV_P2 * xy2;
+    const cf xy2 = 2.0f * x * y;
+    cf xd = x * kr + OCV_P1 * xy2 + OCV_P2 * (r2 + 2.0f * x2);
+    cf yd = y * kr + OCV_P1 * (r2 + 2.0f * y2) + OCV_P2 * xy2;
 #if PRISM
     xd += r2 * (OCV_S1 + OCV_S2 * r2);
     yd += r2 * (OCV_S3 + OCV_S4 * r2);
 #endif
 #if TILT
-    const vf X = OCV_T0 * xd + OCV_T1 * yd + OCV_T2;
-    const vf Y = OCV_T3 * xd + OCV_T4 * yd + OCV_T5;
-    const vf Wt = OCV_T6 * xd + OCV_T7 * yd + OCV_T8;
-    const vf iw = Wt != 0.0f ? 1.0f / Wt : 1.0f;
+    const cf X = OCV_T0 * xd + OCV_T1 * yd + OCV_T2;
+    const cf Y = OCV_T3 * xd + OCV_T4 * yd + OCV_T5;
+    const cf Wt = OCV_T6 * xd + OCV_T7 * yd + OCV_T8;
+    const cf iw = Wt != 0.0f ? 1.0f / Wt : 1.0f;
     xd = X * iw;
     yd = Y * iw;
 #endif
@@ -563,28 +656,66 @@ INLINE void source_offset(const vi u, const int v, vf *bx, vf *by)
     *by = (OCV_FY * yd + OCV_CY) - (float)v;
 }
 #else
-INLINE void source_offset(const vi u, const int v, vf *bx, vf *by)
+INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
 {
     const float ki[9] = {INV_K1, INV_K2, INV_K3, INV_K4, INV_K5, INV_K6, INV_K7, INV_K8, INV_K9};
     const float pi_[9] = {INV_P1, INV_P2, INV_P3, INV_P4, INV_P5, INV_P6, INV_P7, INV_P8, INV_P9};
-    const vf ax = TO_F(u - CXI) - CXF;
+    const cf ax = CTO_F(u - CXI) - CXF;
     const float ay = (float)(v - CYI) - CYF;                      /* per row */
-    const vf tx = ax * INV_SL;
-    const vf ty = (vf)(ay * INV_SL);
-    vf dx, dy, j0, j1, j2, j3;
+    const cf tx = ax * INV_SL;
+    const cf ty = (cf)(ay * INV_SL);
+    cf dx, dy, j0, j1, j2, j3;
     brown_eval(tx + DCX, ty + DCY, INV_ARGS, 0, &dx, &dy, &j0, &j1, &j2, &j3);
 #if REFINE > 0
     const float kf[9] = {FWD_K1, FWD_K2, FWD_K3, FWD_K4, FWD_K5, FWD_K6, FWD_K7, FWD_K8, FWD_K9};
     const float pf[9] = {FWD_P1, FWD_P2, FWD_P3, FWD_P4, FWD_P5, FWD_P6, FWD_P7, FWD_P8, FWD_P9};
+#if FWD_GAIN == 0 && FWD_NT <= 2 && !defined(GENERIC_NEWTON)
+    /* The common forward model (radial terms, P1 P2, no gain) written out:
+     * its Jacobian is symmetric (b = c), 2 dR/d(r^2) is evaluated directly
+     * and 1 + R is shared; about 45 vector operations a step. */
     for (int s = 0; s < REFINE; ++s) {
-        vf ex, ey, a, b, c, d;
+        const cf X = tx + dx, Y = ty + dy;
+        const cf r2 = X * X + Y * Y;
+        cf a = 1.0f, b = 0.0f, d = 1.0f, ex = dx, ey = dy;
+#if FWD_NR > 0
+        cf R = kf[FWD_NR - 1], h = (2.0f * FWD_NR) * kf[FWD_NR - 1];   /* h = 2 dR / d(r^2) */
+        for (int i = FWD_NR - 2; i >= 0; --i) {
+            R = R * r2 + kf[i];
+            h = h * r2 + (2.0f * (i + 1)) * kf[i];
+        }
+        R = R * r2;
+        ex += X * R;
+        ey += Y * R;
+        const cf hX = h * X;
+        a = 1.0f + R;
+        d = a + (h * Y) * Y;
+        a = a + hX * X;
+        b = hX * Y;
+#endif
+#if FWD_NT == 2
+        const float p1 = FWD_P1, p2 = FWD_P2;
+        const cf XY = X * Y;
+        ex += p1 * (r2 + 2.0f * X * X) + (2.0f * p2) * XY;
+        ey += (2.0f * p1) * XY + p2 * (r2 + 2.0f * Y * Y);
+        a += (6.0f * p1) * X + (2.0f * p2) * Y;
+        b += (2.0f * p1) * Y + (2.0f * p2) * X;
+        d += (2.0f * p1) * X + (6.0f * p2) * Y;
+#endif
+        const cf idet = RECIP(a * d - b * b);
+        dx -= (d * ex - b * ey) * idet;
+        dy -= (a * ey - b * ex) * idet;
+    }
+#else
+    for (int s = 0; s < REFINE; ++s) {
+        cf ex, ey, a, b, c, d;
         brown_eval(tx + dx, ty + dy, FWD_ARGS, 1, &ex, &ey, &a, &b, &c, &d);
         ex += dx;                       /* forward(t + d) - t, normalised */
         ey += dy;
-        const vf idet = 1.0f / (a * d - b * c);
+        const cf idet = RECIP(a * d - b * c);
         dx -= (d * ex - b * ey) * idet;
         dy -= (a * ey - c * ex) * idet;
     }
+#endif
 #endif
 #if HAS_SCALE
     *bx = ax * SM1 + LEN * dx;
@@ -1021,11 +1152,42 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
     FOR_LANES(STORE)
 #undef STORE
 #elif CHANNELS == 4
+#if DTYPE == 0 && VW == 8 && defined(ROW_PSHUFB)
+    /* uint8 RGBA, x86: the 32 interleaved bytes from R | G and B | A by two
+     * shuffles each, two 16-byte stores */
+    {
+        const uchar16 rg = (uchar16)(R, G), ba = (uchar16)(B, A);
+        const uchar16 i0 = (uchar16)(0, 8, 128, 128, 1, 9, 128, 128, 2, 10, 128, 128, 3, 11, 128, 128);
+        const uchar16 i1 = (uchar16)(128, 128, 0, 8, 128, 128, 1, 9, 128, 128, 2, 10, 128, 128, 3, 11);
+        const uchar16 four = (uchar16)(4);
+        typedef struct __attribute__((packed)) { uchar16 v; } u128_store;
+        ((__global u128_store *)q)->v = PSHUFB(rg, i0) | PSHUFB(ba, i1);
+        ((__global u128_store *)(q + 16))->v = PSHUFB(rg, i0 + (i0 < (uchar16)(128) ? four : (uchar16)(0))) |
+                                               PSHUFB(ba, i1 + (i1 < (uchar16)(128) ? four : (uchar16)(0)));
+        return;
+    }
+#endif
 #define STORE(i) *(__global pix4 *)(q + 4 * i) = (pix4)(LANE(R, i), LANE(G, i), LANE(B, i), LANE(A, i));
     FOR_LANES(STORE)
 #undef STORE
 #else
 #if VW > 1
+#if DTYPE == 0 && VW == 8 && defined(ROW_PSHUFB)
+    /* uint8 RGB, x86: the 24 interleaved bytes from R | G and B by two
+     * shuffles each (0x80: a zero byte), one 16-byte and one 8-byte store */
+    {
+        const uchar16 rg = (uchar16)(R, G), bb = (uchar16)(B, B);
+        const uchar16 o0 = PSHUFB(rg, ((uchar16)(0, 8, 128, 1, 9, 128, 2, 10, 128, 3, 11, 128, 4, 12, 128, 5))) |
+                           PSHUFB(bb, ((uchar16)(128, 128, 0, 128, 128, 1, 128, 128, 2, 128, 128, 3, 128, 128, 4, 128)));
+        const uchar16 o1 = PSHUFB(rg, ((uchar16)(13, 128, 6, 14, 128, 7, 15, 128, 128, 128, 128, 128, 128, 128, 128, 128))) |
+                           PSHUFB(bb, ((uchar16)(128, 5, 128, 128, 6, 128, 128, 7, 128, 128, 128, 128, 128, 128, 128, 128)));
+        typedef struct __attribute__((packed)) { uchar16 v; } u128_store;
+        typedef struct __attribute__((packed)) { uchar8 v; } u64_store;
+        ((__global u128_store *)q)->v = o0;
+        ((__global u64_store *)(q + 16))->v = o1.lo;
+        return;
+    }
+#endif
     if ((first & (VW - 1)) == 0) {                   /* aligned: three interleaved vector stores */
 #if VW == 4
         *(__global vpix *)(q) = (vpix)(LANE(R, 0), LANE(G, 0), LANE(B, 0), LANE(R, 1));
@@ -1056,11 +1218,22 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #define ROW_AND_COLUMNS                                         \
     const int v0 = get_global_id(1);                            \
     const int v = v0 < H ? v0 : H - 1;                          \
-    const int ub0 = (int)get_global_id(0) * VW;                 \
-    const int ub = ub0 > W - VW ? W - VW : ub0;                 \
-    const vi u = ub + LANES
+    const int ub0 = (int)get_global_id(0) * PPW;                \
+    const int ub = ub0 > W - PPW ? W - PPW : ub0
 
-/* Undistort one image: dst (H x W x CHANNELS) from src (same size, W >= max(2, VW)).
+/* VW pixels from column ub at offsets (bx, by): the common case first, every
+ * lane's 2x2 neighbourhood inside (NaN: not) */
+#define SAMPLE_VW(uu, ubb, bxx, byy)                                                         \
+    {                                                                                        \
+        const vi in = (bxx >= TO_F(-(uu))) & (bxx < TO_F(W - 1 - (uu))) &                    \
+                      (byy >= (float)(-v)) & (byy < (float)(H - 1 - v));                     \
+        if (ALL_LANES(in))                                                                   \
+            sample_store(src, dst, W, H, border, border_value, uu, v, ubb, bxx, byy, 1);     \
+        else                                                                                 \
+            sample_store(src, dst, W, H, border, border_value, uu, v, ubb, bxx, byy, 0);     \
+    }
+
+/* Undistort one image: dst (H x W x CHANNELS) from src (same size, W >= max(2, PPW)).
  * border: 0 constant (taps outside take border_value), 1 replicate. */
 __kernel void KNAME(DTNAME, CHANNELS)(__global const pix_t *restrict src,
                                       __global pix_t *restrict dst,
@@ -1068,24 +1241,27 @@ __kernel void KNAME(DTNAME, CHANNELS)(__global const pix_t *restrict src,
                                       const int border, const float border_value)
 {
     ROW_AND_COLUMNS;
-    vf bx, by;
+#if CW == VW
+    for (int h = 0; h < PPW; h += VW) {
+        const int uh = ub + h;
+        const ci u = uh + CLANES;
+        cf bx, by;
+        source_offset(u, v, &bx, &by);
+        SAMPLE_VW(u, uh, bx, by)
+    }
+#else
+    const ci u = ub + CLANES;
+    cf bx, by;
     source_offset(u, v, &bx, &by);
-    /* the common case first: every lane's 2x2 neighbourhood inside (NaN: not) */
-    const vi in = (bx >= TO_F(-u)) & (bx < TO_F(W - 1 - u)) &
-                  (by >= (float)(-v)) & (by < (float)(H - 1 - v));
-    if (ALL_LANES(in))
-        sample_store(src, dst, W, H, border, border_value, u, v, ub, bx, by, 1);
-    else
-        sample_store(src, dst, W, H, border, border_value, u, v, ub, bx, by, 0);
+    SAMPLE_VW(u.lo, ub, bx.lo, by.lo)
+    SAMPLE_VW(u.hi, ub + VW, bx.hi, by.hi)
+#endif
 }
 
-/* The source positions the undistort kernel samples, as float32 maps (W >= VW). */
-__kernel void maps(__global float *restrict map_x, __global float *restrict map_y,
-                   const int W, const int H)
+/* VW map entries from column ub */
+INLINE void store_maps(__global float *restrict map_x, __global float *restrict map_y,
+                       const int W, const vi u, const int v, const int ub, const vf bx, const vf by)
 {
-    ROW_AND_COLUMNS;
-    vf bx, by;
-    source_offset(u, v, &bx, &by);
     const vf mx = TO_F(u) + bx, my = (float)v + by;
     const int first = v * W + ub;
     __global float *qx = map_x + first, *qy = map_y + first;
@@ -1099,4 +1275,26 @@ __kernel void maps(__global float *restrict map_x, __global float *restrict map_
 #define STORE(i) qx[i] = LANE(mx, i); qy[i] = LANE(my, i);
     FOR_LANES(STORE)
 #undef STORE
+}
+
+/* The source positions the undistort kernel samples, as float32 maps (W >= PPW). */
+__kernel void maps(__global float *restrict map_x, __global float *restrict map_y,
+                   const int W, const int H)
+{
+    ROW_AND_COLUMNS;
+#if CW == VW
+    for (int h = 0; h < PPW; h += VW) {
+        const int uh = ub + h;
+        const ci u = uh + CLANES;
+        cf bx, by;
+        source_offset(u, v, &bx, &by);
+        store_maps(map_x, map_y, W, u, v, uh, bx, by);
+    }
+#else
+    const ci u = ub + CLANES;
+    cf bx, by;
+    source_offset(u, v, &bx, &by);
+    store_maps(map_x, map_y, W, u.lo, v, ub, bx.lo, by.lo);
+    store_maps(map_x, map_y, W, u.hi, v, ub + VW, bx.hi, by.hi);
+#endif
 }

@@ -441,16 +441,20 @@ def _brown_ops(nr: int, nt: int, gain: str, jac: bool) -> int:
     if nr > 0:
         ops += 2 * (nr - 1) + 1 + 2                      # Horner, * r2; dx, dy = x gR, y gR
         if jac:
-            ops += 2 * (nr - 1) + 1                      # dR Horner; g2dR
-            ops += 4 + 3 + 3 + 4                         # axx, axy, ayx, ayy
-        if gain in ("conic", "sine"):
-            ops += 16 + (8 if jac else 0)                # direction, cos/sin t, f (+ df, dfx, dfy)
-        elif gain in ("zero-order", "first-order"):
-            ops += 12 + (8 if jac else 0)                # atan2 (one op here), wrap, f (+ df ...)
-        if gain != "none":
+            ops += 2 * (nr - 1)                          # dR Horner
+        if gain == "none":
+            if jac:
+                ops += 3 + 3 + 1 + 3                     # hx, hy; axx; axy (= ayx); ayy
+        else:
+            if jac:
+                ops += 1 + 4 + 3 + 3 + 4                 # g2dR; axx, axy, ayx, ayy
+            if gain in ("conic", "sine"):
+                ops += 16 + (8 if jac else 0)            # direction, cos/sin t, f (+ df, dfx, dfy)
+            else:                                        # zero-order, first-order
+                ops += 12 + (8 if jac else 0)            # atan2 (one op here), wrap, f (+ df ...)
             ops += 1 + (6 if jac else 0)                 # gR = g R (+ R dgx terms)
     if nt >= 2:
-        ops += 6 + 5 + 2                                 # tx, ty (x*x, y*y shared), dx += tx
+        ops += 1 + 6 + 6 + 2                             # xy; tx, ty; dx += tx, dy += ty
         if nt > 2:
             ops += 2 * (nt - 3) + 2 + 2                  # S Horner, 1 + acc r2, tx S, ty S
         if jac:
@@ -458,6 +462,24 @@ def _brown_ops(nr: int, nt: int, gain: str, jac: bool) -> int:
             if nt > 2:
                 ops += 2 * (nt - 3) + 12                 # dS Horner, the 2 t dS terms, * S
     return ops
+
+
+#: lane operations of RECIP (undistort.cl): the estimate and one Newton-Raphson step
+_RECIP_OPS = 4
+
+
+def _newton_ops(nr: int, nt: int, gain: str) -> int:
+    """Lane operations of one Newton step of ``source_offset`` (undistort.cl)."""
+    if gain == "none" and nt <= 2:                       # the written-out common case
+        ops = 2 + 3                                      # X, Y; r2
+        if nr > 0:
+            ops += 4 * (nr - 1) + 1 + 4                  # R and h Horner, * r2; ex, ey += X R, Y R
+            ops += 1 + 1 + 3 + 2 + 1                     # hX; a = 1 + R; d; a; b
+        if nt == 2:
+            ops += 1 + 7 + 7 + 4 + 4 + 4                 # XY; ex, ey tangential; a, b, d terms
+    else:
+        ops = 2 + _brown_ops(nr, nt, gain, True) + 2     # X, Y; forward + Jacobian; e += d
+    return ops + 3 + _RECIP_OPS + 5 + 5                  # det, 1 / det; dx, dy updates
 
 
 def kernel_ops_per_pixel(und) -> dict:
@@ -473,9 +495,7 @@ def kernel_ops_per_pixel(und) -> dict:
     inv, fwd = und.inverse, und.forward
     coords = 3 + 2                                      # ax = u - CXI - CXF; tx, + DCX
     coords += _brown_ops(len(inv.radial), len(inv.tangential), inv.gain.kind, False)
-    step = 2 + _brown_ops(len(fwd.radial), len(fwd.tangential), fwd.gain.kind, True)
-    step += 2 + 4 + 5 + 5                               # e += d; 1/det; dx, dy updates
-    coords += und.refine * step
+    coords += und.refine * _newton_ops(len(fwd.radial), len(fwd.tangential), fwd.gain.kind)
     coords += 2 + (2 if und.scale != 1.0 else 0)       # LEN * d (+ ax * SM1)
     sample = 11                                         # interior test (4 compares, 3 ands, converts)
     sample += 12 + 7                                    # floor, weights; tap indices

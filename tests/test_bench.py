@@ -190,12 +190,14 @@ def test_quick_bench_writes_complete_json(device, tmp_path, capsys):
         assert AF["ops_per_px"] == AF["coordinates"] + AF["sampling"] and AF["floor_ms"] > 0
         assert AF["gap_kernel_over_floor"] > 0
         M = c["memory"]
-        assert M["unbend_device_bytes"] > 0       # the engine's own figure (info())
+        # the engine's own figure (info()): none on host-memory devices (zero copy)
+        assert (M["unbend_device_bytes"] == 0) == c["zero_copy"]
         assert M["cv2_maps_per_px"] == {"32f": 8.0, "16s": 6.0}
         G = c["agreement"]
         assert max(G[k]["max_abs"] for k in ("closed_kernel", "lut_kernel", "newton_kernel")) <= 1
     assert math.isfinite(r["wall_s"])
     assert r["peak"]["ops_per_s"] > 0 and "Arithmetic peak, measured" in text
+    assert r["peak"]["gops"] == max(r["peak"]["by_kernel_gops"].values())
 
 
 def test_kernel_op_count_follows_the_kernel_shape(device):

@@ -317,6 +317,20 @@ def test_layouts_and_out(device, monkeypatch, zero_copy):
     outbig = np.zeros((H, 2 * W), np.uint8)
     res = u1(img, out=outbig[:, 1::2])                      # non-contiguous out
     assert np.array_equal(res, ref) and np.array_equal(outbig[:, 1::2], ref)
+    inplace = img.copy()
+    assert u1(inplace, out=inplace) is inplace and np.array_equal(inplace, ref)   # out is the input
+    raw = np.zeros(H * W + 3, np.uint8)
+    odd = raw[3:].reshape(H, W)                             # start not 4-byte aligned
+    odd[...] = img
+    oddout = np.zeros(H * W + 5, np.uint8)[5:].reshape(H, W)
+    assert np.array_equal(u1(odd), ref) and np.array_equal(u1(odd, out=oddout), ref)
+    f4 = textured((H, W, 4), np.float32, seed=7)
+    u4 = Undistorter(cal, channels=4, dtype=np.float32, device=device)
+    ref4 = u4(f4)
+    rawf = np.zeros(H * W * 4 + 1, np.float32)
+    oddf = rawf[1:].reshape(H, W, 4)                        # float4 pixels not 16-byte aligned
+    oddf[...] = f4
+    assert np.array_equal(u4(oddf), ref4)
     rgb = textured((H, W, 3), np.uint8, seed=6)
     u3 = Undistorter(cal, channels=3, device=device)
     ref3 = u3(rgb)
@@ -372,15 +386,21 @@ def test_calibration_path_and_info(device, tmp_path):
     info = u.info()
     for key in ("device", "refine", "mapping_error", "scale", "framing", "memory_bytes"):
         assert key in info
-    assert info["memory_bytes"] == 2 * W * H * 4 * 2
+    # on host-memory devices the kernel works in the caller's arrays
+    assert info["memory_bytes"] == (0 if info["zero_copy"] else 2 * W * H * 4 * 2)
     assert info["refine"] == u.refine and info["framing"] == "same" and info["scale"] == 1.0
     with pytest.raises(CalibrationError):
         Undistorter(str(tmp_path / "missing.json"), device=device)
 
 
-def test_no_allocation_per_call(device, monkeypatch):
+@pytest.mark.parametrize("zero_copy", [False, True])
+def test_no_allocation_per_call(device, monkeypatch, zero_copy):
+    """Copy path: the two frame buffers are allocated once.  Zero-copy path
+    (host-memory devices): no device memory at all, each call wraps the
+    caller's input and the result array (CL_MEM_USE_HOST_PTR)."""
     import pyopencl as cl
 
+    monkeypatch.setattr(engine_mod, "USE_ZERO_COPY", zero_copy)
     u = Undistorter(calibration("mild"), channels=3, device=device)
     img = textured((H, W, 3), np.uint8)
     first = u(img)
@@ -389,13 +409,21 @@ def test_no_allocation_per_call(device, monkeypatch):
     real = cl.Buffer
 
     def counting(*a, **k):
-        created.append(a)
+        created.append((a, k))
         return real(*a, **k)
 
     monkeypatch.setattr(cl, "Buffer", counting)
-    for _ in range(5):
-        assert np.array_equal(u(img), first)
-    assert created == [] and u._buffers is buffers
+    results = [u(img) for _ in range(5)]
+    assert all(np.array_equal(r, first) for r in results)
+    assert u._buffers is buffers
+    if not u.zero_copy:
+        assert created == []
+    else:
+        assert buffers is None and len(created) == 10
+        hosts = [k["hostbuf"] for a, k in created]
+        assert all(a[1] & cl.mem_flags.USE_HOST_PTR for a, k in created)
+        assert all(np.shares_memory(h, img) for h in hosts[0::2])
+        assert all(np.shares_memory(h, r) for h, r in zip(hosts[1::2], results))
 
 
 def test_threads_share_one_engine(device):

@@ -254,6 +254,9 @@ def test_device_memory_exhausted_by_many_engines(device, monkeypatch, u3):
     exhausted and what holds it (not a crash, and it holds nothing itself);
     the live engines keep working; freeing engines frees their memory and a
     new engine then works."""
+    # the copy path, where each engine holds two frames of device memory (on
+    # host-memory devices the default zero-copy path holds none)
+    monkeypatch.setattr(engine_mod, "USE_ZERO_COPY", False)
     img = textured((H, W, 3), np.uint8, seed=11)
     want = u3(img)                        # (warms the refine="auto" decision too)
     per_engine = 2 * W * H * 3

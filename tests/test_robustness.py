@@ -415,13 +415,22 @@ def _max_alloc(device):
 
 def test_frame_at_the_allocation_limit_works(device, monkeypatch):
     """With the device's per-buffer limit (monkeypatched) set to exactly one
-    frame's bytes, that frame is corrected correctly."""
+    frame's bytes, that frame is corrected correctly: on the copy path, with
+    the engine's two frame buffers, and on the zero-copy path, wrapping the
+    caller's arrays."""
+    for zero_copy in (False, True):
+        monkeypatch.setattr(engine_mod, "USE_ZERO_COPY", zero_copy)
+        _frame_at_the_allocation_limit(device, monkeypatch)
+
+
+def _frame_at_the_allocation_limit(device, monkeypatch):
     w, h, c = 40, 30, 3
     budget = DeviceBudget(monkeypatch, max_alloc=w * h * c * 4)
     u = Undistorter(tiny_calibration(w, h), channels=c, dtype=np.float32, refine=1, device=device)
     img = textured((h, w, c), np.float32)
     assert_matches_cpu(u(img), u, img)
-    assert u.info()["memory_bytes"] == 2 * w * h * c * 4 and budget.refused == 0
+    held = 0 if u.zero_copy else 2 * w * h * c * 4
+    assert u.info()["memory_bytes"] == held and budget.refused == 0
     tally("images", limit_tried=1, correct=1)
 
 

@@ -71,10 +71,39 @@ GPU_VECTOR_WIDTH = 1
 CPU_PIXELS_PER_ITEM = 16
 #: work-group shape (work items along x, rows)
 LOCAL_SIZE = (16, 4)
-#: Map ALLOC_HOST_PTR buffers and copy with NumPy instead of clEnqueueCopy,
-#: on devices that share host memory.  Off: on PoCL (CPU) the mapped path
-#: measured slower (1080p grey in+out: 0.80 ms vs 0.43 ms wall, best of 5x20).
-USE_ZERO_COPY = False
+#: On devices that share host memory (CPUs, integrated GPUs) the kernel reads
+#: the caller's array and writes the result array where they are: each call
+#: wraps them in CL_MEM_USE_HOST_PTR buffers (no device memory, no copies on
+#: PoCL, where mapping such a buffer returns the array itself), and the result
+#: is mapped for reading once the kernel is done, which is where a runtime
+#: that keeps its own copy writes it back.  Measured on PoCL, 1080p: about
+#: 1.5 ms (gray8) to 4.5 ms (float32 grey) less per call than copying in and
+#: out of engine-owned buffers.  False: the copy path on every device.
+USE_ZERO_COPY = True
+
+#: byte alignment of the frames the kernel works in (its widest aligned store: 32 bytes)
+_ALIGN = 64
+
+
+def _is_aligned(a: np.ndarray, align: int) -> bool:
+    return a.__array_interface__["data"][0] % align == 0
+
+
+def aligned_empty(shape, dtype, align: int = _ALIGN) -> np.ndarray:
+    """``np.empty(shape, dtype)`` whose data start is a multiple of ``align`` bytes
+    (a view into a slightly larger byte array)."""
+    dt = np.dtype(dtype)
+    n = int(np.prod(shape)) * dt.itemsize
+    raw = np.empty(n + align, np.uint8)
+    off = (-raw.__array_interface__["data"][0]) % align
+    return raw[off:off + n].view(dt).reshape(shape)
+
+
+def _copy_aligned(a: np.ndarray) -> np.ndarray:
+    b = aligned_empty(a.shape, a.dtype)
+    np.copyto(b, a)
+    return b
+
 
 _SOURCE = "undistort.cl"
 _auto_lock = threading.Lock()
@@ -184,9 +213,12 @@ class Undistorter:
         profiling on a queue created with profiling enabled).
 
     One instance may be shared by threads: launches and copies are serialised
-    by a lock.  Device buffers are allocated on the first call and reused;
-    input and output move with plain ``clEnqueueCopy`` (mapping host-memory
-    buffers measured slower on PoCL, see ``USE_ZERO_COPY``).  Engines that
+    by a lock.  On devices that share host memory (CPUs, integrated GPUs) the
+    kernel works in the caller's arrays, wrapped per call as
+    ``CL_MEM_USE_HOST_PTR`` buffers: no device memory and, on PoCL, no copies
+    (``USE_ZERO_COPY``).  On other devices two frame buffers are allocated on
+    the first call and reused, and input and output move with
+    ``clEnqueueCopy``.  Engines that
     differ only in dtype, channels or border share the compiled ``maps``
     kernel, and the ``refine="auto"`` decision is cached per device, model
     pair, frame size and scale.
@@ -510,15 +542,12 @@ class Undistorter:
         return image
 
     def _alloc(self):
-        """Device buffers (and, on host-memory devices, their mapped views): once."""
+        """The engine's device buffers, one frame in and one out (the copy path): once."""
         cl = self._cl
         mf = cl.mem_flags
         w, h = self.size
         nbytes = w * h * self.channels * self.dtype.itemsize
         flags_in, flags_out = mf.READ_ONLY, mf.WRITE_ONLY
-        if self.zero_copy:
-            flags_in |= mf.ALLOC_HOST_PTR
-            flags_out |= mf.ALLOC_HOST_PTR
         src_g = self._buffer(flags_in, nbytes)
         try:
             dst_g = self._buffer(flags_out, nbytes)
@@ -544,13 +573,17 @@ class Undistorter:
             if not out.flags.writeable:
                 raise ImageError("out: expected a writeable array, got a read-only one")
         else:
-            out = np.empty(image.shape, self.dtype)
+            out = aligned_empty(image.shape, self.dtype) if self.zero_copy else \
+                np.empty(image.shape, self.dtype)
         cl = self._cl
         with self._lock:
-            if self._buffers is None:
+            if not self.zero_copy and self._buffers is None:
                 self._alloc()
             try:
-                self._enqueue(image, out)
+                if self.zero_copy:
+                    self._enqueue_in_place(image, out)
+                else:
+                    self._enqueue(image, out)
             except cl.Error as e:
                 # a device that allocates lazily fails here, at the first use of a buffer
                 if self._exhausted(e):
@@ -558,30 +591,62 @@ class Undistorter:
                 raise
         return out
 
+    def _wrap(self, flags, array):
+        """A USE_HOST_PTR buffer over ``array`` (C-contiguous): no device memory."""
+        cl = self._cl
+        try:
+            return cl.Buffer(self.context, flags | cl.mem_flags.USE_HOST_PTR, hostbuf=array)
+        except (cl.LogicError, cl.MemoryError, cl.RuntimeError) as e:
+            raise self._cl_failure(e, array.nbytes) from None
+
+    def _enqueue_in_place(self, image, out) -> None:
+        """Launch on the caller's arrays (under the lock; ``zero_copy``)."""
+        cl = self._cl
+        mf = cl.mem_flags
+        w, h = self.size
+        gsize, lsize = self._launch_size()
+        q = self.queue
+        src = np.ascontiguousarray(image)
+        if not _is_aligned(src, min(_ALIGN, 4 * self.dtype.itemsize) if self.channels == 4 else 16):
+            src = _copy_aligned(src)     # the kernel's pixel loads need natural alignment
+        # the kernel's aligned vector stores need the frame start aligned; the
+        # input must not be the output (the kernel reads while it writes)
+        target = out if (out.flags.c_contiguous and _is_aligned(out, _ALIGN)
+                         and not np.may_share_memory(out, src)) else \
+            aligned_empty(image.shape, self.dtype)
+        src_g = self._wrap(mf.READ_ONLY, src)
+        try:
+            dst_g = self._wrap(mf.WRITE_ONLY, target)
+        except OpenCLError:
+            src_g.release()
+            raise
+        try:
+            self._knl.set_args(src_g, dst_g, np.int32(w), np.int32(h),
+                               np.int32(BORDERS[self.border]), np.float32(self.border_value))
+            self.last_event = cl.enqueue_nd_range_kernel(q, self._knl, gsize, lsize)
+            m, _ = cl.enqueue_map_buffer(q, dst_g, cl.map_flags.READ, 0, target.shape,
+                                         self.dtype, wait_for=[self.last_event])
+            try:
+                if m.__array_interface__["data"][0] != target.__array_interface__["data"][0]:
+                    np.copyto(target, m)         # a runtime that kept its own copy
+            finally:
+                m.base.release(q)
+            q.finish()
+        finally:
+            src_g.release()
+            dst_g.release()
+        if target is not out:
+            np.copyto(out, target)
+
     def _enqueue(self, image, out) -> None:
         """Copy in, launch, copy out (under the lock, buffers allocated)."""
         cl = self._cl
         gsize, lsize = self._launch_size()
         src_g, dst_g = self._buffers
         q = self.queue
-        if self.zero_copy:
-            m, _ = cl.enqueue_map_buffer(q, src_g, cl.map_flags.WRITE_INVALIDATE_REGION, 0,
-                                         image.shape, self.dtype)
-            try:
-                np.copyto(m, image)
-            finally:
-                m.base.release(q)
-        else:
-            cl.enqueue_copy(q, src_g, np.ascontiguousarray(image))
+        cl.enqueue_copy(q, src_g, np.ascontiguousarray(image))
         self.last_event = cl.enqueue_nd_range_kernel(q, self._knl, gsize, lsize)
-        if self.zero_copy:
-            m, _ = cl.enqueue_map_buffer(q, dst_g, cl.map_flags.READ, 0, image.shape,
-                                         self.dtype, wait_for=[self.last_event])
-            try:
-                np.copyto(out, m)
-            finally:
-                m.base.release(q)
-        elif out.flags.c_contiguous:
+        if out.flags.c_contiguous:
             cl.enqueue_copy(q, out, dst_g)
         else:
             tmp = np.empty(image.shape, self.dtype)

@@ -681,3 +681,38 @@ __kernel void fma_peak(__global float *restrict out, const float m, const float 
     const float8 t = (a0 + a1) + (a2 + a3) + (a4 + a5) + (a6 + a7);
     out[get_global_id(0)] = t.s0 + t.s1 + t.s2 + t.s3 + t.s4 + t.s5 + t.s6 + t.s7;
 }
+
+/* fma_peak with 16 lanes per chain: 8 float16 chains on AVX-512 (one zmm
+ * register each), elsewhere 16 float8 chains (float16 arithmetic is split
+ * there, and float16 built-ins crash PoCL on AVX2); 256 operations per
+ * iteration either way.  The engine's coordinate function runs on float16
+ * on AVX-512 CPUs, so its arithmetic floor is this kernel's rate. */
+__kernel void fma_peak16(__global float *restrict out, const float m, const float c,
+                         const int iters)
+{
+    const float s = (float)get_global_id(0) * 1e-7f;
+#if defined(__AVX512F__)
+    float16 a0 = s + 0.1f, a1 = s + 0.2f, a2 = s + 0.3f, a3 = s + 0.4f;
+    float16 a4 = s + 0.5f, a5 = s + 0.6f, a6 = s + 0.7f, a7 = s + 0.8f;
+    for (int i = 0; i < iters; ++i) {
+        a0 = a0 * m + c; a1 = a1 * m + c; a2 = a2 * m + c; a3 = a3 * m + c;
+        a4 = a4 * m + c; a5 = a5 * m + c; a6 = a6 * m + c; a7 = a7 * m + c;
+    }
+    const float16 t16 = (a0 + a1) + (a2 + a3) + (a4 + a5) + (a6 + a7);
+    const float8 t = t16.lo + t16.hi;
+#else
+    float8 a0 = s + 0.1f, a1 = s + 0.2f, a2 = s + 0.3f, a3 = s + 0.4f;
+    float8 a4 = s + 0.5f, a5 = s + 0.6f, a6 = s + 0.7f, a7 = s + 0.8f;
+    float8 b0 = s + 0.15f, b1 = s + 0.25f, b2 = s + 0.35f, b3 = s + 0.45f;
+    float8 b4 = s + 0.55f, b5 = s + 0.65f, b6 = s + 0.75f, b7 = s + 0.85f;
+    for (int i = 0; i < iters; ++i) {
+        a0 = a0 * m + c; a1 = a1 * m + c; a2 = a2 * m + c; a3 = a3 * m + c;
+        a4 = a4 * m + c; a5 = a5 * m + c; a6 = a6 * m + c; a7 = a7 * m + c;
+        b0 = b0 * m + c; b1 = b1 * m + c; b2 = b2 * m + c; b3 = b3 * m + c;
+        b4 = b4 * m + c; b5 = b5 * m + c; b6 = b6 * m + c; b7 = b7 * m + c;
+    }
+    const float8 t = (a0 + a1) + (a2 + a3) + (a4 + a5) + (a6 + a7) +
+                     (b0 + b1) + (b2 + b3) + (b4 + b5) + (b6 + b7);
+#endif
+    out[get_global_id(0)] = t.s0 + t.s1 + t.s2 + t.s3 + t.s4 + t.s5 + t.s6 + t.s7;
+}

@@ -402,12 +402,15 @@ class CopyFloor:
 
 
 class PeakRate:
-    """The device's float multiply-add throughput (``fma_peak`` in
-    ablation.cl): operations per second, each multiply and each add one
-    operation, best of ``rounds`` launches of ``items`` work items."""
+    """The device's float multiply-add throughput (``fma_peak`` and
+    ``fma_peak16`` in ablation.cl, 8 and 16 lanes per chain): operations per
+    second, each multiply and each add one operation, the best kernel's best
+    of ``rounds`` launches of ``items`` work items."""
 
     ITERS = 512
-    OPS_PER_ITER = 8 * 8 * 2     # 8 chains x 8 lanes x (multiply + add)
+    KERNELS = {"fma_peak": (8 * 8 * 2, "8 float8 multiply-add chains per work item"),
+               "fma_peak16": (8 * 16 * 2, "8 float16 multiply-add chains per work item "
+                                          "(16 float8 without AVX-512)")}
 
     def __init__(self, queue, items: int = 1 << 15):
         from ..host.cache import get_program, kernel_source
@@ -419,20 +422,30 @@ class PeakRate:
         self.items = int(items)
         self.out_g = cl.Buffer(queue.context, cl.mem_flags.WRITE_ONLY, 4 * self.items)
         prg = get_program(queue.context, kernel_source("ablation.cl"), [])
-        self._knl = cl.Kernel(prg, "fma_peak")
-        self._knl.set_args(self.out_g, np.float32(0.999), np.float32(1e-3), np.int32(self.ITERS))
+        self._knls = {}
+        for name in self.KERNELS:
+            k = cl.Kernel(prg, name)
+            k.set_args(self.out_g, np.float32(0.999), np.float32(1e-3), np.int32(self.ITERS))
+            self._knls[name] = k
 
     def measure(self, rounds: int = 5) -> dict:
-        best = None
-        for _ in range(rounds + 1):          # the first launch warms up
-            ev = self._cl.enqueue_nd_range_kernel(self.queue, self._knl, (self.items,),
-                                                  (LOCAL_X,))
-            ev.wait()
-            t = _ev_seconds(ev)
-            best = t if best is None or t < best else best
-        ops = self.items * self.ITERS * self.OPS_PER_ITER
-        return {"ops_per_s": ops / best, "gops": ops / best / 1e9, "seconds": best,
-                "kernel": "fma_peak (ablation.cl): 8 float8 multiply-add chains per work item"}
+        rates = {}
+        for name, knl in self._knls.items():
+            best = None
+            for _ in range(rounds + 1):          # the first launch warms up
+                ev = self._cl.enqueue_nd_range_kernel(self.queue, knl, (self.items,), (LOCAL_X,))
+                ev.wait()
+                t = _ev_seconds(ev)
+                best = t if best is None or t < best else best
+            ops = self.items * self.ITERS * self.KERNELS[name][0]
+            rates[name] = (ops / best, best)
+        name = max(rates, key=lambda k: rates[k][0])
+        rate, seconds = rates[name]
+        return {"ops_per_s": rate, "gops": rate / 1e9, "seconds": seconds,
+                "by_kernel_gops": {k: v[0] / 1e9 for k, v in rates.items()},
+                "kernel": f"{name} (ablation.cl): {self.KERNELS[name][1]}, the faster of "
+                          + " and ".join(f"{k} {v[0] / 1e9:.0f}" for k, v in rates.items())
+                          + " G ops/s"}
 
 
 def _brown_ops(nr: int, nt: int, gain: str, jac: bool) -> int:
@@ -949,8 +962,11 @@ def run_bench(sizes=None, cases=None, repeats: int | None = None, warmup: int | 
             info = und.info()
             memory = {
                 "unbend_device_bytes": int(info.get("memory_bytes", 0)),
-                "unbend_device_bytes_note": "Undistorter.info()['memory_bytes']: source and "
-                                            "destination frames; no map",
+                "unbend_device_bytes_note": ("Undistorter.info()['memory_bytes']: 0, the kernel "
+                                             "works in the caller's arrays (zero copy); no map"
+                                             if und.zero_copy else
+                                             "Undistorter.info()['memory_bytes']: source and "
+                                             "destination frames; no map"),
                 "closed_ablation_device_bytes": abl.device_bytes["closed"],
                 "lut_ablation_device_bytes": abl.device_bytes["lut"],
                 "newton_ablation_device_bytes": abl.device_bytes["newton"],
@@ -1059,7 +1075,8 @@ def format_markdown(report: dict) -> str:
         lines.append(f"| {c['size'][0]}x{c['size'][1]} | {c['case']} | {_mib(F['bytes_moved'])} | {fl} "
                      f"| {bws} | {_x(F['gap_kernel_over_floor'])} | {_x(F['gap_e2e_over_floor'])} "
                      f"| {af} "
-                     f"| {_mib(M['unbend_device_bytes'])} | {_mib(M['cv2_maps_32f_bytes'])} "
+                     f"| {_mib(M['unbend_device_bytes'])}{' (zero copy)' if c.get('zero_copy') else ''} "
+                     f"| {_mib(M['cv2_maps_32f_bytes'])} "
                      f"| {_mib(M['cv2_maps_16s_bytes'])} |")
     lines += ["", "## §5.1 methods side by side: kernel-only time (median [IQR] ms) and "
                   "source-position error vs float64 (px)", "",

@@ -81,7 +81,10 @@ LOCAL_SIZE = (16, 4)
 #: out of engine-owned buffers.  False: the copy path on every device.
 USE_ZERO_COPY = True
 
-#: byte alignment of the frames the kernel works in (its widest aligned store: 32 bytes)
+#: byte alignment the kernel needs of a frame's start (its whole-pixel RGBA
+#: loads and stores; NumPy allocates at least this); others go through a copy
+_FRAME_ALIGN = 16
+#: alignment of the result arrays the engine allocates (a cache line)
 _ALIGN = 64
 
 
@@ -607,11 +610,11 @@ class Undistorter:
         gsize, lsize = self._launch_size()
         q = self.queue
         src = np.ascontiguousarray(image)
-        if not _is_aligned(src, min(_ALIGN, 4 * self.dtype.itemsize) if self.channels == 4 else 16):
-            src = _copy_aligned(src)     # the kernel's pixel loads need natural alignment
-        # the kernel's aligned vector stores need the frame start aligned; the
-        # input must not be the output (the kernel reads while it writes)
-        target = out if (out.flags.c_contiguous and _is_aligned(out, _ALIGN)
+        if not _is_aligned(src, _FRAME_ALIGN):
+            src = _copy_aligned(src)     # whole-pixel loads (RGBA) need up to 16 bytes
+        # the same for the output, which must not be the input either (the
+        # kernel reads while it writes)
+        target = out if (out.flags.c_contiguous and _is_aligned(out, _FRAME_ALIGN)
                          and not np.may_share_memory(out, src)) else \
             aligned_empty(image.shape, self.dtype)
         src_g = self._wrap(mf.READ_ONLY, src)

@@ -755,6 +755,12 @@ typedef pix_t vpix;
 #error "CHANNELS must be 1, 3 or 4"
 #endif
 typedef XCAT2(PIXNAME, 4) pix4;
+/* the VW-pixel vector stores (CPU) are unaligned: frames start anywhere
+ * 16-byte aligned (the engine works in the caller's arrays on host-memory
+ * devices, see engine.USE_ZERO_COPY); on x86 an unaligned vector move costs
+ * the same as an aligned one on aligned data.  Whole-pixel (pix4) accesses
+ * need only the pixel's own alignment, at most 16 bytes. */
+typedef struct __attribute__((packed)) { vpix v; } vpix_u;
 
 #define CAT4(a, b, c, d) a##b##c##d
 #define XCAT4(a, b, c, d) CAT4(a, b, c, d)
@@ -1144,7 +1150,7 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #if CHANNELS == 1
 #if VW > 1
     if ((first & (VW - 1)) == 0) {                   /* aligned: one vector store */
-        *(__global vpix *)q = R;
+        ((__global vpix_u *)q)->v = R;
         return;
     }
 #endif
@@ -1190,15 +1196,15 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #endif
     if ((first & (VW - 1)) == 0) {                   /* aligned: three interleaved vector stores */
 #if VW == 4
-        *(__global vpix *)(q) = (vpix)(LANE(R, 0), LANE(G, 0), LANE(B, 0), LANE(R, 1));
-        *(__global vpix *)(q + 4) = (vpix)(LANE(G, 1), LANE(B, 1), LANE(R, 2), LANE(G, 2));
-        *(__global vpix *)(q + 8) = (vpix)(LANE(B, 2), LANE(R, 3), LANE(G, 3), LANE(B, 3));
+        ((__global vpix_u *)(q))->v = (vpix)(LANE(R, 0), LANE(G, 0), LANE(B, 0), LANE(R, 1));
+        ((__global vpix_u *)(q + 4))->v = (vpix)(LANE(G, 1), LANE(B, 1), LANE(R, 2), LANE(G, 2));
+        ((__global vpix_u *)(q + 8))->v = (vpix)(LANE(B, 2), LANE(R, 3), LANE(G, 3), LANE(B, 3));
 #else
-        *(__global vpix *)(q) = (vpix)(LANE(R, 0), LANE(G, 0), LANE(B, 0), LANE(R, 1),
+        ((__global vpix_u *)(q))->v = (vpix)(LANE(R, 0), LANE(G, 0), LANE(B, 0), LANE(R, 1),
                                        LANE(G, 1), LANE(B, 1), LANE(R, 2), LANE(G, 2));
-        *(__global vpix *)(q + 8) = (vpix)(LANE(B, 2), LANE(R, 3), LANE(G, 3), LANE(B, 3),
+        ((__global vpix_u *)(q + 8))->v = (vpix)(LANE(B, 2), LANE(R, 3), LANE(G, 3), LANE(B, 3),
                                            LANE(R, 4), LANE(G, 4), LANE(B, 4), LANE(R, 5));
-        *(__global vpix *)(q + 16) = (vpix)(LANE(G, 5), LANE(B, 5), LANE(R, 6), LANE(G, 6),
+        ((__global vpix_u *)(q + 16))->v = (vpix)(LANE(G, 5), LANE(B, 5), LANE(R, 6), LANE(G, 6),
                                             LANE(B, 6), LANE(R, 7), LANE(G, 7), LANE(B, 7));
 #endif
         return;

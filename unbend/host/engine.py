@@ -84,15 +84,13 @@ USE_ZERO_COPY = True
 #: byte alignment the kernel needs of a frame's start (its whole-pixel RGBA
 #: loads and stores; NumPy allocates at least this); others go through a copy
 _FRAME_ALIGN = 16
-#: alignment of the result arrays the engine allocates (a cache line)
-_ALIGN = 64
 
 
 def _is_aligned(a: np.ndarray, align: int) -> bool:
     return a.__array_interface__["data"][0] % align == 0
 
 
-def aligned_empty(shape, dtype, align: int = _ALIGN) -> np.ndarray:
+def aligned_empty(shape, dtype, align: int = _FRAME_ALIGN) -> np.ndarray:
     """``np.empty(shape, dtype)`` whose data start is a multiple of ``align`` bytes
     (a view into a slightly larger byte array)."""
     dt = np.dtype(dtype)
@@ -302,10 +300,10 @@ class Undistorter:
         while vw > w:
             vw //= 2
         self.vector_width = vw if vw in (1, 4, 8) else 1
-        ppw = CPU_PIXELS_PER_ITEM if self.device.type & cl.device_type.CPU else 1
-        #: output pixels per work item (a multiple of vector_width)
-        self.pixels_per_item = ppw if (self.vector_width == 8 and ppw == 16 and w >= 16) \
-            else self.vector_width
+        wide = (self.device.type & cl.device_type.CPU and self.vector_width == 8
+                and CPU_PIXELS_PER_ITEM == 16 and w >= 16)
+        #: output pixels per work item (the kernel's PPW: vector_width, or 16)
+        self.pixels_per_item = 16 if wide else self.vector_width
         self._check_device_memory()
         self._base_defines = self._geometry_defines()
         if self.opencv is not None:
@@ -557,8 +555,7 @@ class Undistorter:
         except OpenCLError:
             src_g.release()   # not held until the error is collected
             raise
-        self._knl.set_args(src_g, dst_g, np.int32(w), np.int32(h),
-                           np.int32(BORDERS[self.border]), np.float32(self.border_value))
+        self._set_args(src_g, dst_g)
         self._buffers = (src_g, dst_g)
         self._buffer_bytes = 2 * nbytes
 
@@ -594,6 +591,11 @@ class Undistorter:
                 raise
         return out
 
+    def _set_args(self, src_g, dst_g) -> None:
+        w, h = self.size
+        self._knl.set_args(src_g, dst_g, np.int32(w), np.int32(h),
+                           np.int32(BORDERS[self.border]), np.float32(self.border_value))
+
     def _wrap(self, flags, array):
         """A USE_HOST_PTR buffer over ``array`` (C-contiguous): no device memory."""
         cl = self._cl
@@ -606,7 +608,6 @@ class Undistorter:
         """Launch on the caller's arrays (under the lock; ``zero_copy``)."""
         cl = self._cl
         mf = cl.mem_flags
-        w, h = self.size
         gsize, lsize = self._launch_size()
         q = self.queue
         src = np.ascontiguousarray(image)
@@ -624,8 +625,7 @@ class Undistorter:
             src_g.release()
             raise
         try:
-            self._knl.set_args(src_g, dst_g, np.int32(w), np.int32(h),
-                               np.int32(BORDERS[self.border]), np.float32(self.border_value))
+            self._set_args(src_g, dst_g)
             self.last_event = cl.enqueue_nd_range_kernel(q, self._knl, gsize, lsize)
             m, _ = cl.enqueue_map_buffer(q, dst_g, cl.map_flags.READ, 0, target.shape,
                                          self.dtype, wait_for=[self.last_event])

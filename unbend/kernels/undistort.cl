@@ -669,14 +669,14 @@ INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
 #if REFINE > 0
     const float kf[9] = {FWD_K1, FWD_K2, FWD_K3, FWD_K4, FWD_K5, FWD_K6, FWD_K7, FWD_K8, FWD_K9};
     const float pf[9] = {FWD_P1, FWD_P2, FWD_P3, FWD_P4, FWD_P5, FWD_P6, FWD_P7, FWD_P8, FWD_P9};
-#if FWD_GAIN == 0 && FWD_NT <= 2 && !defined(GENERIC_NEWTON)
-    /* The common forward model (radial terms, P1 P2, no gain) written out:
-     * its Jacobian is symmetric (b = c), 2 dR/d(r^2) is evaluated directly
-     * and 1 + R is shared; about 45 vector operations a step. */
     for (int s = 0; s < REFINE; ++s) {
+        cf ex = dx, ey = dy, a = 1.0f, b = 0.0f, c, d = 1.0f;   /* forward(t + d) - t; Jacobian */
+#if FWD_GAIN == 0 && FWD_NT <= 2 && !defined(GENERIC_NEWTON)
+        /* The common forward model (radial terms, P1 P2, no gain) written
+         * out: its Jacobian is symmetric (c = b), 2 dR/d(r^2) is evaluated
+         * directly and 1 + R is shared; about 45 vector operations a step. */
         const cf X = tx + dx, Y = ty + dy;
         const cf r2 = X * X + Y * Y;
-        cf a = 1.0f, b = 0.0f, d = 1.0f, ex = dx, ey = dy;
 #if FWD_NR > 0
         cf R = kf[FWD_NR - 1], h = (2.0f * FWD_NR) * kf[FWD_NR - 1];   /* h = 2 dR / d(r^2) */
         for (int i = FWD_NR - 2; i >= 0; --i) {
@@ -701,21 +701,17 @@ INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
         b += (2.0f * p1) * Y + (2.0f * p2) * X;
         d += (2.0f * p1) * X + (6.0f * p2) * Y;
 #endif
-        const cf idet = RECIP(a * d - b * b);
-        dx -= (d * ex - b * ey) * idet;
-        dy -= (a * ey - b * ex) * idet;
-    }
+        c = b;
 #else
-    for (int s = 0; s < REFINE; ++s) {
-        cf ex, ey, a, b, c, d;
-        brown_eval(tx + dx, ty + dy, FWD_ARGS, 1, &ex, &ey, &a, &b, &c, &d);
-        ex += dx;                       /* forward(t + d) - t, normalised */
-        ey += dy;
+        cf ox, oy;
+        brown_eval(tx + dx, ty + dy, FWD_ARGS, 1, &ox, &oy, &a, &b, &c, &d);
+        ex += ox;
+        ey += oy;
+#endif
         const cf idet = RECIP(a * d - b * c);
         dx -= (d * ex - b * ey) * idet;
         dy -= (a * ey - c * ex) * idet;
     }
-#endif
 #endif
 #if HAS_SCALE
     *bx = ax * SM1 + LEN * dx;

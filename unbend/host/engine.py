@@ -76,9 +76,11 @@ LOCAL_SIZE = (16, 4)
 #: wraps them in CL_MEM_USE_HOST_PTR buffers (no device memory, no copies on
 #: PoCL, where mapping such a buffer returns the array itself), and the result
 #: is mapped for reading once the kernel is done, which is where a runtime
-#: that keeps its own copy writes it back.  Measured on PoCL, 1080p: about
-#: 1.5 ms (gray8) to 4.5 ms (float32 grey) less per call than copying in and
-#: out of engine-owned buffers.  False: the copy path on every device.
+#: that keeps its own copy writes it back.  Measured on PoCL, 1080p (bench):
+#: end to end within 0.5 ms of the kernel time, where copying in and out of
+#: engine-owned buffers added 1.5 ms (gray8) to 4.6 ms (float32 grey).  The
+#: result goes straight into ``out``: a call that fails may leave it partly
+#: written.  False: the copy path on every device.
 USE_ZERO_COPY = True
 
 #: byte alignment the kernel needs of a frame's start (its whole-pixel RGBA

@@ -643,6 +643,42 @@ def test_row_windows_match_the_per_lane_loads(device, monkeypatch, channels, dty
         assert 0.0 < fits.mean() < 1.0, fits.mean()
 
 
+@pytest.mark.parametrize("channels,dtype", [(1, np.uint8), (4, np.uint8), (1, np.uint16),
+                                            (1, np.float32)])
+def test_wide_sampler_matches_the_8_lane_one(device, monkeypatch, channels, dtype):
+    """The 16-lane sampler (AVX-512BW: grey and uint8 RGBA in one pass on
+    zmm registers, taps from 32-pixel row windows) gives the bytes of the
+    8-lane sample_store it bypasses (-DNO_WIDE_SAMPLER), on a strong lens
+    where some 16-lane groups fit its window and some do not."""
+    w, h = 203, 117
+    L = 0.5 * math.hypot(w, h)
+    cal = Calibration((w, h), BrownModel((w / 2 + 9.3, h / 2 - 5.1), (0.35 / L ** 2, 0.1 / L ** 4),
+                                         (4e-3 / L, -3e-3 / L)))
+    shape = (h, w) if channels == 1 else (h, w, channels)
+    rng = np.random.default_rng(6)
+    img = (rng.random(shape).astype(dtype) if dtype == np.float32 else
+           rng.integers(0, np.iinfo(dtype).max, shape, endpoint=True, dtype=dtype))
+    fast = Undistorter(cal, channels=channels, dtype=dtype, refine=1, framing="fill",
+                       device=device)
+    real = engine_mod.get_program
+    monkeypatch.setattr(engine_mod, "get_program",
+                        lambda ctx, src, opts=(): real(ctx, src, list(opts) + ["-DNO_WIDE_SAMPLER=1"]))
+    plain = Undistorter(cal, channels=channels, dtype=dtype, refine=1, framing="fill",
+                        device=device)
+    assert np.array_equal(fast(img), plain(img))
+    if fast.pixels_per_item >= 16:
+        mx, my = fast.maps()
+        x0, y0 = np.floor(mx).astype(int), np.floor(my).astype(int)
+        n = (w // 16) * 16
+        gx, gy = x0[:, :n].reshape(h, -1, 16), y0[:, :n].reshape(h, -1, 16)
+        ylo = np.minimum(gy[..., 0], gy[..., 15])
+        inside = (gx >= 0).all(-1) & (gx <= w - 2).all(-1) & (gy >= 0).all(-1) & (gy <= h - 2).all(-1)
+        fits = inside & (np.all((gx - gx[..., :1] >= 0) & (gx - gx[..., :1] <= 30), axis=-1)
+                         & np.all((gy - ylo[..., None] >= 0) & (gy - ylo[..., None] <= 1), axis=-1)
+                         & (ylo + 2 <= h - 1) & (gx[..., 0] + 32 <= w))
+        assert 0.0 < fits.mean() < 1.0, fits.mean()
+
+
 def _strong_calibration(w=203, h=117, gain=None, tangential=(4e-3, -3e-3)):
     L = 0.5 * math.hypot(w, h)
     return Calibration((w, h), BrownModel((w / 2 + 9.3, h / 2 - 5.1), (0.35 / L ** 2, 0.1 / L ** 4),

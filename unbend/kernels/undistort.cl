@@ -1059,6 +1059,32 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
             const vi down = wdy != 0;
             X0 = select(ta0, ta1, down); Y0 = select(tb0, tb1, down);
             X1 = select(ta1, ta2, down); Y1 = select(tb1, tb2, down);
+#if defined(__AVX512F__) && !defined(NO_WIDE_RGBA)
+            /* AVX-512: Eq 2-2 in pixel-vector form, four interleaved RGBA
+             * pixels per float16 (one zmm), the weights repeated per
+             * channel: no channel split, and the result is already
+             * interleaved (two 16-byte stores).  The same float operations
+             * per value as the planar path, so the same bytes. */
+#define WIDE_HALF(half, wsel)                                                               \
+            {                                                                               \
+                const float16 a0 = convert_float16(as_uchar16(X0.half)), b0 = convert_float16(as_uchar16(Y0.half)); \
+                const float16 a1 = convert_float16(as_uchar16(X1.half)), b1 = convert_float16(as_uchar16(Y1.half)); \
+                const float16 wx16 = wx.wsel, wy16 = wy.wsel;                              \
+                const float16 top = a0 + wx16 * (b0 - a0), bot = a1 + wx16 * (b1 - a1);   \
+                const float16 r = top + wy16 * (bot - top) + 0.5f;                          \
+                typedef struct __attribute__((packed)) { uchar16 v; } u128_store;           \
+                ((__global u128_store *)(q + (wsel##_OFF)))->v =                            \
+                    convert_uchar16(r < 0.0f ? 0.0f : (r > MAXV ? MAXV : r));               \
+            }
+#define s0000111122223333_OFF 0
+#define s4444555566667777_OFF 16
+            WIDE_HALF(lo, s0000111122223333)
+            WIDE_HALF(hi, s4444555566667777)
+#undef WIDE_HALF
+#undef s0000111122223333_OFF
+#undef s4444555566667777_OFF
+            return;
+#endif
         } else
 #endif
         {
@@ -1212,6 +1238,159 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #endif
 }
 
+/* ------------------------------------ 16-lane grey sampler (AVX-512BW) */
+/* Where the coordinates are 16 lanes (CW 16: AVX-512), grey frames whose 16
+ * lanes are all interior and whose taps lie in a 32-pixel window of each of
+ * three rows are sampled in one pass on zmm registers: the floor, weights,
+ * Eq 2-2 and the conversion on 16 lanes at once, and the 64 taps from three
+ * row loads and three permutes (uint8 / uint16: vpermw on the row widened to
+ * 32 16-bit values, a: lanes 0-15, b: 16-31; float32: two vpermi2ps per row).
+ * The same float operations per value as sample_store, so the same output
+ * (tests/test_engine.py builds -DNO_WIDE_SAMPLER); the rest (edges, lanes
+ * whose taps spread wider) goes through sample_store, 8 lanes at a time. */
+#if CW == 16 && defined(__AVX512BW__) && defined(__has_builtin) && \
+    defined(__ENDIAN_LITTLE__) && !defined(NO_WIDE_SAMPLER)
+#if CHANNELS == 1 && DTYPE == 2
+#if __has_builtin(__builtin_ia32_vpermi2varps512)
+#define WIDE_SAMPLER 1
+#endif
+#elif CHANNELS == 1
+#if __has_builtin(__builtin_ia32_permvarhi512)
+#define WIDE_SAMPLER 1
+#endif
+#elif CHANNELS == 4 && DTYPE == 0
+#if __has_builtin(__builtin_ia32_vpermi2vard512)
+#define WIDE_SAMPLER 1
+#endif
+#endif
+#endif
+#ifdef WIDE_SAMPLER
+typedef short w32s __attribute__((vector_size(64)));
+typedef ushort w32us __attribute__((vector_size(64)));
+#if DTYPE == 0
+typedef uchar w32pix __attribute__((vector_size(32)));
+#elif DTYPE == 1
+typedef short w32pix __attribute__((vector_size(64)));     /* the same 16 bits */
+#else
+typedef float w32pix __attribute__((vector_size(128)));
+#endif
+typedef struct __attribute__((packed)) { w32pix v; } w32pix_u;
+typedef struct __attribute__((packed)) { XCAT2(PIXNAME, 16) v; } v16pix_u;
+#define LO16(x) __builtin_shufflevector(x, x, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15)
+#define HI16(x) __builtin_shufflevector(x, x, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31)
+#define CAT16(a, b) __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, \
+                                            16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31)
+
+/* Returns 1 where it sampled and stored the 16 pixels from column ub of row
+ * v (at offsets bx, by), 0 where sample_store must. */
+INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict dst,
+                    const int W, const int H, const int16 u, const int v, const int ub,
+                    const float16 bx, const float16 by)
+{
+    const int16 in = (bx >= convert_float16(-u)) & (bx < convert_float16(W - 1 - u)) &
+                     (by >= (float)(-v)) & (by < (float)(H - 1 - v));
+    if (!(as_ulong(convert_char8(in.lo)) == 0xFFFFFFFFFFFFFFFFUL &
+          as_ulong(convert_char8(in.hi)) == 0xFFFFFFFFFFFFFFFFUL))
+        return 0;
+    int16 fx = __builtin_convertvector(bx, int16), fy = __builtin_convertvector(by, int16);
+    fx -= (bx < __builtin_convertvector(fx, float16)) ? 1 : 0;        /* floor */
+    fy -= (by < __builtin_convertvector(fy, float16)) ? 1 : 0;
+    const int16 x0 = u + fx, y0 = v + fy;
+    const int wxlo = x0.s0, wylo = min(y0.s0, y0.sf);
+    const int16 wo = x0 - wxlo, wdy = y0 - wylo;
+    const int16 ok = (as_uint16(wo) <= (uint16)(30u)) & (as_uint16(wdy) <= (uint16)(1u));
+    if (!((as_ulong(convert_char8(ok.lo)) == 0xFFFFFFFFFFFFFFFFUL) &
+          (as_ulong(convert_char8(ok.hi)) == 0xFFFFFFFFFFFFFFFFUL) &
+          (wylo + 2 <= H - 1) & (wxlo + 32 <= W)))
+        return 0;
+    const float16 wx = bx - __builtin_convertvector(fx, float16);
+    const float16 wy = by - __builtin_convertvector(fy, float16);
+    __global const pix_t *row = src + (wylo * W + wxlo) * CHANNELS;
+    const int16 down = wdy != 0;                     /* the lane's top row is wylo + 1 */
+#if CHANNELS == 4
+    /* uint8 RGBA: each pixel one 32-bit int, 32 of them (two zmm) per row;
+     * tap a and tap b of the 16 lanes one vpermi2d each per row.  Then Eq 2-2
+     * in pixel-vector form, four interleaved pixels per float16 (the weights
+     * repeated per channel), so the result is already interleaved. */
+    typedef struct __attribute__((packed)) { int16 v; } i512_u;
+    const int16 ia = wo, ib = wo + 1;
+#define ROWI(n, p) const int16 lo##n = ((__global const i512_u *)(p))->v,                      \
+                               hi##n = ((__global const i512_u *)((p) + 64))->v;             \
+    const int16 a##n = __builtin_ia32_vpermi2vard512(lo##n, ia, hi##n);                         \
+    const int16 b##n = __builtin_ia32_vpermi2vard512(lo##n, ib, hi##n);
+    ROWI(0, row) ROWI(1, row + 4 * W) ROWI(2, row + 8 * W)
+#undef ROWI
+    const int16 X0 = select(a0, a1, down), Y0 = select(b0, b1, down);
+    const int16 X1 = select(a1, a2, down), Y1 = select(b1, b2, down);
+    __global uchar *q = dst + (v * W + ub) * 4;
+    typedef struct __attribute__((packed)) { uchar16 v; } u128_u;
+#define QUARTER(k, lanes, wsel)                                                                 \
+    {                                                                                           \
+        const float16 a0 = __builtin_convertvector(as_uchar16(X0.lanes), float16);             \
+        const float16 b0 = __builtin_convertvector(as_uchar16(Y0.lanes), float16);             \
+        const float16 a1 = __builtin_convertvector(as_uchar16(X1.lanes), float16);             \
+        const float16 b1 = __builtin_convertvector(as_uchar16(Y1.lanes), float16);             \
+        const float16 wxk = wx.wsel, wyk = wy.wsel;                                             \
+        const float16 tp = a0 + wxk * (b0 - a0), bt = a1 + wxk * (b1 - a1);                     \
+        const float16 r = tp + wyk * (bt - tp) + 0.5f;                 /* SAT_ROUND */          \
+        ((__global u128_u *)(q + 16 * k))->v =                                                  \
+            __builtin_convertvector(r < 0.0f ? 0.0f : (r > MAXV ? MAXV : r), uchar16);          \
+    }
+    QUARTER(0, s0123, s0000111122223333)
+    QUARTER(1, s4567, s4444555566667777)
+    QUARTER(2, s89ab, s88889999aaaabbbb)
+    QUARTER(3, scdef, sccccddddeeeeffff)
+#undef QUARTER
+#elif DTYPE == 2
+    const int16 ia = wo, ib = wo + 1;
+#define ROWF(n, p) const float16 lo##n = ((__global const v16pix_u *)(p))->v,                   \
+                                 hi##n = ((__global const v16pix_u *)((p) + 16))->v;          \
+    const float16 a##n = __builtin_ia32_vpermi2varps512(lo##n, ia, hi##n);                      \
+    const float16 b##n = __builtin_ia32_vpermi2varps512(lo##n, ib, hi##n);
+    ROWF(0, row) ROWF(1, row + W) ROWF(2, row + 2 * W)
+#undef ROWF
+    const float16 t00 = select(a0, a1, down), t10 = select(b0, b1, down);
+    const float16 t01 = select(a1, a2, down), t11 = select(b1, b2, down);
+#else
+    /* the row widened to 32 16-bit values; idx: tap a of lanes 0-15, then b */
+    const w32s idx = __builtin_convertvector(CAT16(wo, wo + 1), w32s);
+#if DTYPE == 0
+#define ROWW(p) __builtin_convertvector(((__global const w32pix_u *)(p))->v, w32s)
+#else
+#define ROWW(p) (((__global const w32pix_u *)(p))->v)
+#endif
+    const w32us r0 = (w32us)__builtin_ia32_permvarhi512(ROWW(row), idx);
+    const w32us r1 = (w32us)__builtin_ia32_permvarhi512(ROWW(row + W), idx);
+    const w32us r2 = (w32us)__builtin_ia32_permvarhi512(ROWW(row + 2 * W), idx);
+#undef ROWW
+    const w32s dn = __builtin_convertvector(CAT16(down, down), w32s);
+    const w32us top = (w32us)((w32s)r0 ^ (((w32s)r0 ^ (w32s)r1) & dn));   /* down ? r1 : r0 */
+    const w32us bot = (w32us)((w32s)r1 ^ (((w32s)r1 ^ (w32s)r2) & dn));
+    const float16 t00 = __builtin_convertvector(LO16(top), float16);
+    const float16 t10 = __builtin_convertvector(HI16(top), float16);
+    const float16 t01 = __builtin_convertvector(LO16(bot), float16);
+    const float16 t11 = __builtin_convertvector(HI16(bot), float16);
+#endif
+#if CHANNELS == 1
+    const float16 tp = t00 + wx * (t10 - t00);
+    const float16 bt = t01 + wx * (t11 - t01);
+    const float16 val = tp + wy * (bt - tp);
+    __global pix_t *q = dst + v * W + ub;
+#if DTYPE == 2
+    ((__global v16pix_u *)q)->v = val;
+#else
+    const float16 r = val + 0.5f;                    /* SAT_ROUND */
+    ((__global v16pix_u *)q)->v =
+        __builtin_convertvector(r < 0.0f ? 0.0f : (r > MAXV ? MAXV : r), XCAT2(PIXNAME, 16));
+#endif
+#endif /* CHANNELS == 1 */
+    return 1;
+}
+#undef LO16
+#undef HI16
+#undef CAT16
+#endif
+
 /* ---------------------------------------------------------------- kernels */
 
 /* Work items past the edge (the global size is rounded up to whole
@@ -1255,6 +1434,10 @@ __kernel void KNAME(DTNAME, CHANNELS)(__global const pix_t *restrict src,
     const ci u = ub + CLANES;
     cf bx, by;
     source_offset(u, v, &bx, &by);
+#ifdef WIDE_SAMPLER
+    if (sample16(src, dst, W, H, u, v, ub, bx, by))
+        return;
+#endif
     SAMPLE_VW(u.lo, ub, bx.lo, by.lo)
     SAMPLE_VW(u.hi, ub + VW, bx.hi, by.hi)
 #endif

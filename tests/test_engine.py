@@ -719,6 +719,47 @@ def test_sixteen_pixels_per_item_match_eight(device, monkeypatch, channels, dtyp
         assert np.abs(a.astype(int) - b.astype(int)).max() <= 1
 
 
+def test_newton_lattice_matches_per_pixel_newton(device, monkeypatch):
+    """Frames at least LATTICE_MIN_WIDTH wide do 64 pixels per CPU work item
+    and run the Newton steps on a 16-point lattice of each item's pixels, the
+    correction interpolated.  On the bench's strong lens at 1100x620 (not a
+    multiple of 64 wide: the last item is clamped), for 1 and 2 steps: the
+    source positions are within 2e-4 px of the per-pixel steps
+    (-DNO_LATTICE; measured 1.2e-4) and within 3e-4 px of the float64
+    inverse (measured 1.8e-4, per pixel 1.0e-4); the 8-lane build
+    (-DNO_WIDE_COORDS, as on CPUs without AVX-512) gives the same positions
+    within one float32 ulp; outputs within 1 LSB; narrower frames keep 16."""
+    import pyopencl as cl
+
+    from unbend.workflows.bench import bench_calibration
+
+    cal = bench_calibration((1100, 620))
+    real = engine_mod.get_program
+
+    def built_with(option, refine):
+        with monkeypatch.context() as m:
+            m.setattr(engine_mod, "get_program",
+                      lambda ctx, src, opts=(): real(ctx, src, list(opts) + [option]))
+            return Undistorter(cal, refine=refine, device=device)
+
+    img = textured((620, 1100), np.uint8, seed=4)
+    for refine in (1, 2):
+        lattice = Undistorter(cal, refine=refine, device=device)
+        if lattice.vector_width != 8 or not (lattice.device.type & cl.device_type.CPU):
+            pytest.skip("the lattice is for CPU devices with 8-lane vectors")
+        assert lattice.pixels_per_item == 64
+        per_pixel = built_with("-DNO_LATTICE=1", refine)
+        m = lattice.maps()
+        _close_maps(m, per_pixel.maps(), 2e-4)
+        _close_maps(m, built_with("-DNO_WIDE_COORDS=1", refine).maps(),
+                    float(np.spacing(np.float32(1024.0))))
+        assert lattice.mapping_error["max_px"] <= 3e-4
+        a, b = lattice(img), per_pixel(img)
+        assert np.abs(a.astype(int) - b.astype(int)).max() <= 1
+    small = Undistorter(_strong_calibration(), device=device)
+    assert small.pixels_per_item == 16
+
+
 @pytest.mark.parametrize("lens", ["plain", "p3", "gain"])
 def test_written_out_newton_step_matches_the_generic_one(device, monkeypatch, lens):
     """The Newton step written out for the common forward model (radial, P1 P2,

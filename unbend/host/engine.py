@@ -66,9 +66,17 @@ MAX_TERMS = 9
 CPU_VECTOR_WIDTH = 8
 GPU_VECTOR_WIDTH = 1
 #: output pixels per work item along x on CPU devices with 8-wide vectors (the
-#: kernel's PPW: two vectors; on AVX-512 the coordinate function does all 16
-#: as one float16, measured about 20 % off the 1080p gray8 kernel)
-CPU_PIXELS_PER_ITEM = 16
+#: kernel's PPW), at most: 16 (on AVX-512 the coordinate function does all 16
+#: as one float16, measured about 20 % off the 1080p gray8 kernel), or 64 on
+#: frames at least LATTICE_MIN_WIDTH wide, where the Newton steps run at 16
+#: points of the item's 64 pixels and their correction is interpolated
+#: (undistort.cl, "the Newton lattice"; measured about 20 % off the 1080p
+#: gray8 kernel, and 4e-5 px on the worst-case mapping error of the bench lens)
+CPU_PIXELS_PER_ITEM = 64
+#: the lattice's interpolation error grows as the frame shrinks (the same lens
+#: at a smaller size bends faster per pixel): on the bench lens, float64,
+#: 4.7e-5 px max at 1920 wide, 7.1e-5 at 1280, 1.1e-4 at 640, 2.8e-4 at 96
+LATTICE_MIN_WIDTH = 1024
 #: work-group shape (work items along x, rows)
 LOCAL_SIZE = (16, 4)
 #: On devices that share host memory (CPUs, integrated GPUs) the kernel reads
@@ -302,10 +310,13 @@ class Undistorter:
         while vw > w:
             vw //= 2
         self.vector_width = vw if vw in (1, 4, 8) else 1
-        wide = (self.device.type & cl.device_type.CPU and self.vector_width == 8
-                and CPU_PIXELS_PER_ITEM == 16 and w >= 16)
-        #: output pixels per work item (the kernel's PPW: vector_width, or 16)
-        self.pixels_per_item = 16 if wide else self.vector_width
+        cpu8 = bool(self.device.type & cl.device_type.CPU) and self.vector_width == 8
+        #: output pixels per work item (the kernel's PPW): on CPUs (8 lanes) 64,
+        #: where the Newton steps run on a lattice of 16 points per item, or 16
+        #: for frames narrower than 64; elsewhere vector_width
+        self.pixels_per_item = next((p for p, wmin in ((64, LATTICE_MIN_WIDTH), (16, 16))
+                                     if cpu8 and p <= CPU_PIXELS_PER_ITEM and w >= wmin),
+                                    self.vector_width)
         self._check_device_memory()
         self._base_defines = self._geometry_defines()
         if self.opencv is not None:
@@ -502,7 +513,9 @@ class Undistorter:
         lx, ly = LOCAL_SIZE
         ppw = self.pixels_per_item
         gx = (w + ppw - 1) // ppw
-        lx = min(lx, gx)
+        # the widest work-group up to twice LOCAL_SIZE's that pads the row least
+        # (1920 px at 64 per item: 30 items, one group of 30, not 32)
+        lx = min(range(1, min(2 * lx, gx) + 1), key=lambda n: (-(-gx // n) * n - gx, -n))
         ly = min(ly, h)
         return ((gx + lx - 1) // lx * lx, (h + ly - 1) // ly * ly), (lx, ly)
 

@@ -405,19 +405,20 @@ typedef XCAT2(int, VSUF) vi;
 #define TO_F(x) XCAT2(convert_float, VSUF)(x)
 #define TO_I(x) XCAT2(convert_int, VSUF)(x)     /* rounds towards zero */
 
-/* A work item does PPW pixels: VW, or 2 VW on CPUs.  The coordinate function
- * works on CW lanes: with PPW = 16 on AVX-512 CPUs, all 16 source positions
- * as one float16 (one zmm instruction where float8 is one ymm: the coordinate
- * function is arithmetic bound, measured 20 % of the gray8 kernel), sampled
- * as two halves of 8; elsewhere CW = VW, once per VW pixels. */
+/* A work item does PPW pixels: VW, or 16 or 64 on CPUs with VW 8 (64: the
+ * Newton lattice below).  The coordinate function works on CW lanes: on
+ * AVX-512 CPUs 16 source positions as one float16 (one zmm instruction
+ * where float8 is one ymm: the coordinate function is arithmetic bound,
+ * measured 20 % of the gray8 kernel), sampled in one pass (sample16) or as
+ * two halves of 8; elsewhere CW = VW. */
 #ifndef PPW
-#define PPW VW               /* output pixels per work item along x: VW or 2 VW */
+#define PPW VW               /* output pixels per work item along x */
 #endif
-#if PPW != VW && PPW != 2 * VW
-#error "PPW must be VW or 2 VW"
+#if PPW != VW && !(VW == 8 && (PPW == 16 || PPW == 64))
+#error "PPW must be VW, or 16 or 64 with VW 8"
 #endif
 #ifndef CW
-#if PPW == 16 && VW == 8 && defined(__AVX512F__) && !defined(NO_WIDE_COORDS)
+#if PPW >= 16 && VW == 8 && defined(__AVX512F__) && !defined(NO_WIDE_COORDS)
 #define CW 16                /* float16 is one zmm register */
 #else
 #define CW VW                /* elsewhere VW lanes at a time (float16 built-ins are calls
@@ -429,13 +430,13 @@ typedef vf cf;
 typedef vi ci;
 #define CSUF VSUF
 #define CLANES LANES
-#elif CW == 16 && VW == 8 && PPW == 16
+#elif CW == 16 && VW == 8 && PPW >= 16
 typedef float16 cf;
 typedef int16 ci;
 #define CSUF 16
 #define CLANES ((int16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
 #else
-#error "CW must be VW, or 16 with VW 8 and PPW 16"
+#error "CW must be VW, or 16 with VW 8 and PPW 16 or 64"
 #endif
 #define CTO_F(x) XCAT2(convert_float, CSUF)(x)
 
@@ -656,16 +657,23 @@ INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
     *by = (OCV_FY * yd + OCV_CY) - (float)v;
 }
 #else
-INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
+/* The closed-form inverse (Eq 2-1 form, thesis ch. 5) at output pixel
+ * offsets (ax, ay) from the centre: t = a / L (normalised) and the
+ * normalised displacement d, so the source is c + L (t + d) (+ scale). */
+INLINE void closed_form(const cf ax, const float ay, cf *tx, cf *ty, cf *dx, cf *dy)
 {
     const float ki[9] = {INV_K1, INV_K2, INV_K3, INV_K4, INV_K5, INV_K6, INV_K7, INV_K8, INV_K9};
     const float pi_[9] = {INV_P1, INV_P2, INV_P3, INV_P4, INV_P5, INV_P6, INV_P7, INV_P8, INV_P9};
-    const cf ax = CTO_F(u - CXI) - CXF;
-    const float ay = (float)(v - CYI) - CYF;                      /* per row */
-    const cf tx = ax * INV_SL;
-    const cf ty = (cf)(ay * INV_SL);
-    cf dx, dy, j0, j1, j2, j3;
-    brown_eval(tx + DCX, ty + DCY, INV_ARGS, 0, &dx, &dy, &j0, &j1, &j2, &j3);
+    cf j0, j1, j2, j3;
+    *tx = ax * INV_SL;
+    *ty = (cf)(ay * INV_SL);
+    brown_eval(*tx + DCX, *ty + DCY, INV_ARGS, 0, dx, dy, &j0, &j1, &j2, &j3);
+}
+
+/* REFINE Newton steps on the forward model: d such that forward(t + d) = t */
+INLINE void newton_steps(const cf tx, const cf ty, cf *dxp, cf *dyp)
+{
+    cf dx = *dxp, dy = *dyp;
 #if REFINE > 0
     const float kf[9] = {FWD_K1, FWD_K2, FWD_K3, FWD_K4, FWD_K5, FWD_K6, FWD_K7, FWD_K8, FWD_K9};
     const float pf[9] = {FWD_P1, FWD_P2, FWD_P3, FWD_P4, FWD_P5, FWD_P6, FWD_P7, FWD_P8, FWD_P9};
@@ -713,6 +721,13 @@ INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
         dy -= (a * ey - c * ex) * idet;
     }
 #endif
+    *dxp = dx;
+    *dyp = dy;
+}
+
+/* pixel offsets (bx, by) from the normalised displacement */
+INLINE void offsets(const cf ax, const float ay, const cf dx, const cf dy, cf *bx, cf *by)
+{
 #if HAS_SCALE
     *bx = ax * SM1 + LEN * dx;
     *by = ay * SM1 + LEN * dy;
@@ -721,6 +736,111 @@ INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
     *by = LEN * dy;
 #endif
 }
+
+INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
+{
+    const cf ax = CTO_F(u - CXI) - CXF;
+    const float ay = (float)(v - CYI) - CYF;                      /* per row */
+    cf tx, ty, dx, dy;
+    closed_form(ax, ay, &tx, &ty, &dx, &dy);
+    newton_steps(tx, ty, &dx, &dy);
+    offsets(ax, ay, dx, dy, bx, by);
+}
+
+/* ----------------------------------------------- the Newton lattice (CPU) */
+/* With 64 pixels per work item (CPU, VW 8), the Newton steps run at 16
+ * points of the item's row segment, at columns ub + 4.2 k (k = 0..15,
+ * 0 and 63 included), and the correction they make to the closed form is
+ * interpolated linearly to the 64 pixels; the closed form itself is still
+ * evaluated at every pixel.  The correction is small (under 0.6 px at the
+ * corners of the bench's strong lens) and smooth, so the interpolation
+ * adds little: measured on that lens, 4.7e-5 px max over every pixel of
+ * the 1080p frame (float64), below the kernel's float32 rounding; the
+ * engine's mapping-error figures (and refine='auto') measure the kernel
+ * as built.  The Newton work per pixel drops to a quarter.
+ * LAT_A / LAT_B: the lattice points either side of each pixel of group g
+ * (CW pixels), LAT_T its weight; generated from j 15 / 63 (j: the pixel's
+ * column in the item), exact to float rounding.  -DNO_LATTICE: per pixel. */
+#if REFINE > 0 && PPW == 64 && VW == 8 && (CW == 8 || CW == 16) && !defined(NO_LATTICE)
+#define LATTICE 1
+#if CW == 16
+#define LAT_POS0 ((cf)(0.0f, 4.2f, 8.4f, 12.6f, 16.8f, 21.0f, 25.2f, 29.4f, 33.6f, 37.8f, 42.0f, 46.2f, 50.4f, 54.6f, 58.8f, 63.0f))
+#define LAT_PICK(L, ...) __builtin_shufflevector(L##0, L##0, __VA_ARGS__)
+#define LAT_A0 0, 0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3
+#define LAT_B0 1, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4
+#define LAT_T0 ((cf)(0.0f, 0.23809524f, 0.47619048f, 0.71428571f, 0.95238095f, 0.19047619f, 0.42857143f, 0.66666667f, 0.9047619f, 0.14285714f, 0.38095238f, 0.61904762f, 0.85714286f, 0.095238095f, 0.33333333f, 0.57142857f))
+#define LAT_A1 3, 4, 4, 4, 4, 5, 5, 5, 5, 5, 6, 6, 6, 6, 7, 7
+#define LAT_B1 4, 5, 5, 5, 5, 6, 6, 6, 6, 6, 7, 7, 7, 7, 8, 8
+#define LAT_T1 ((cf)(0.80952381f, 0.047619048f, 0.28571429f, 0.52380952f, 0.76190476f, 0.0f, 0.23809524f, 0.47619048f, 0.71428571f, 0.95238095f, 0.19047619f, 0.42857143f, 0.66666667f, 0.9047619f, 0.14285714f, 0.38095238f))
+#define LAT_A2 7, 7, 8, 8, 8, 8, 9, 9, 9, 9, 10, 10, 10, 10, 10, 11
+#define LAT_B2 8, 8, 9, 9, 9, 9, 10, 10, 10, 10, 11, 11, 11, 11, 11, 12
+#define LAT_T2 ((cf)(0.61904762f, 0.85714286f, 0.095238095f, 0.33333333f, 0.57142857f, 0.80952381f, 0.047619048f, 0.28571429f, 0.52380952f, 0.76190476f, 0.0f, 0.23809524f, 0.47619048f, 0.71428571f, 0.95238095f, 0.19047619f))
+#define LAT_A3 11, 11, 11, 12, 12, 12, 12, 13, 13, 13, 13, 14, 14, 14, 14, 14
+#define LAT_B3 12, 12, 12, 13, 13, 13, 13, 14, 14, 14, 14, 15, 15, 15, 15, 15
+#define LAT_T3 ((cf)(0.42857143f, 0.66666667f, 0.9047619f, 0.14285714f, 0.38095238f, 0.61904762f, 0.85714286f, 0.095238095f, 0.33333333f, 0.57142857f, 0.80952381f, 0.047619048f, 0.28571429f, 0.52380952f, 0.76190476f, 1.0f))
+#define FOR_GROUPS(M) M(0) M(1) M(2) M(3)
+#else
+#define LAT_POS0 ((cf)(0.0f, 4.2f, 8.4f, 12.6f, 16.8f, 21.0f, 25.2f, 29.4f))
+#define LAT_POS1 ((cf)(33.6f, 37.8f, 42.0f, 46.2f, 50.4f, 54.6f, 58.8f, 63.0f))
+#define LAT_PICK(L, ...) __builtin_shufflevector(L##0, L##1, __VA_ARGS__)
+#define LAT_A0 0, 0, 0, 0, 0, 1, 1, 1
+#define LAT_B0 1, 1, 1, 1, 1, 2, 2, 2
+#define LAT_T0 ((cf)(0.0f, 0.23809524f, 0.47619048f, 0.71428571f, 0.95238095f, 0.19047619f, 0.42857143f, 0.66666667f))
+#define LAT_A1 1, 2, 2, 2, 2, 3, 3, 3
+#define LAT_B1 2, 3, 3, 3, 3, 4, 4, 4
+#define LAT_T1 ((cf)(0.9047619f, 0.14285714f, 0.38095238f, 0.61904762f, 0.85714286f, 0.095238095f, 0.33333333f, 0.57142857f))
+#define LAT_A2 3, 4, 4, 4, 4, 5, 5, 5
+#define LAT_B2 4, 5, 5, 5, 5, 6, 6, 6
+#define LAT_T2 ((cf)(0.80952381f, 0.047619048f, 0.28571429f, 0.52380952f, 0.76190476f, 0.0f, 0.23809524f, 0.47619048f))
+#define LAT_A3 5, 5, 6, 6, 6, 6, 7, 7
+#define LAT_B3 6, 6, 7, 7, 7, 7, 8, 8
+#define LAT_T3 ((cf)(0.71428571f, 0.95238095f, 0.19047619f, 0.42857143f, 0.66666667f, 0.9047619f, 0.14285714f, 0.38095238f))
+#define LAT_A4 7, 7, 8, 8, 8, 8, 9, 9
+#define LAT_B4 8, 8, 9, 9, 9, 9, 10, 10
+#define LAT_T4 ((cf)(0.61904762f, 0.85714286f, 0.095238095f, 0.33333333f, 0.57142857f, 0.80952381f, 0.047619048f, 0.28571429f))
+#define LAT_A5 9, 9, 10, 10, 10, 10, 10, 11
+#define LAT_B5 10, 10, 11, 11, 11, 11, 11, 12
+#define LAT_T5 ((cf)(0.52380952f, 0.76190476f, 0.0f, 0.23809524f, 0.47619048f, 0.71428571f, 0.95238095f, 0.19047619f))
+#define LAT_A6 11, 11, 11, 12, 12, 12, 12, 13
+#define LAT_B6 12, 12, 12, 13, 13, 13, 13, 14
+#define LAT_T6 ((cf)(0.42857143f, 0.66666667f, 0.9047619f, 0.14285714f, 0.38095238f, 0.61904762f, 0.85714286f, 0.095238095f))
+#define LAT_A7 13, 13, 13, 14, 14, 14, 14, 14
+#define LAT_B7 14, 14, 14, 15, 15, 15, 15, 15
+#define LAT_T7 ((cf)(0.33333333f, 0.57142857f, 0.80952381f, 0.047619048f, 0.28571429f, 0.52380952f, 0.76190476f, 1.0f))
+#define FOR_GROUPS(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7)
+#endif
+
+/* the Newton correction at lattice chunk LAT_POS##n from column ub of row v */
+#define LATTICE_CHUNK(n)                                                                   \
+    cf lx##n, ly##n;                                                                       \
+    {                                                                                      \
+        const cf ax = (float)(ub - CXI) + (LAT_POS##n - CXF);                              \
+        cf tx, ty, dx, dy;                                                                 \
+        closed_form(ax, ay, &tx, &ty, &dx, &dy);                                           \
+        cf nx = dx, ny = dy;                                                               \
+        newton_steps(tx, ty, &nx, &ny);                                                    \
+        lx##n = nx - dx;                                                                   \
+        ly##n = ny - dy;                                                                   \
+    }
+#if CW == 16
+#define LATTICE_DECL const float ay = (float)(v - CYI) - CYF; LATTICE_CHUNK(0)
+#else
+#define LATTICE_DECL const float ay = (float)(v - CYI) - CYF; LATTICE_CHUNK(0) LATTICE_CHUNK(1)
+#endif
+/* group g's offsets (bx, by): the closed form at its CW pixels (columns u)
+ * plus the interpolated correction */
+#define GROUP_OFFSET(g, u, bx, by)                                                         \
+    {                                                                                      \
+        const cf ax = CTO_F((u) - CXI) - CXF;                                              \
+        cf tx, ty, dx, dy;                                                                 \
+        closed_form(ax, ay, &tx, &ty, &dx, &dy);                                           \
+        const cf xa = LAT_PICK(lx, LAT_A##g), xb = LAT_PICK(lx, LAT_B##g);                 \
+        const cf ya = LAT_PICK(ly, LAT_A##g), yb = LAT_PICK(ly, LAT_B##g);                 \
+        dx += xa + LAT_T##g * (xb - xa);                                                   \
+        dy += ya + LAT_T##g * (yb - ya);                                                   \
+        offsets(ax, ay, dx, dy, &bx, &by);                                                 \
+    }
+#endif
 #endif /* INVERSE_KIND */
 
 /* ------------------------------------------------------------- sampling */
@@ -1414,6 +1534,49 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
             sample_store(src, dst, W, H, border, border_value, uu, v, ubb, bxx, byy, 0);     \
     }
 
+/* CW pixels from column ug of row v, at offsets (bx, by) */
+#if CW == VW
+#define SAMPLE_CW(u, ug, bx, by) SAMPLE_VW(u, ug, bx, by)
+#else
+#ifdef WIDE_SAMPLER
+#define SAMPLE16(u, ug, bx, by) if (!sample16(src, dst, W, H, u, v, ug, bx, by))
+#else
+#define SAMPLE16(u, ug, bx, by)
+#endif
+#define SAMPLE_CW(u, ug, bx, by)                                                             \
+    SAMPLE16(u, ug, bx, by)                                                                  \
+    {                                                                                        \
+        SAMPLE_VW((u).lo, ug, (bx).lo, (by).lo)                                              \
+        SAMPLE_VW((u).hi, (ug) + VW, (bx).hi, (by).hi)                                       \
+    }
+#endif
+
+/* The work item's PPW pixels, CW at a time: their source offsets (bx, by)
+ * (per pixel, or with the Newton lattice), then PER_GROUP(u, ug, bx, by). */
+#ifdef LATTICE
+#define COORDINATE_GROUPS(PER_GROUP)                                                         \
+    LATTICE_DECL                                                                             \
+    FOR_GROUPS(PER_GROUP##_LAT)
+#define LAT_GROUP(g, PER_GROUP)                                                              \
+    {                                                                                        \
+        const int ug = ub + (g) * CW;                                                        \
+        const ci u = ug + CLANES;                                                            \
+        cf bx, by;                                                                           \
+        GROUP_OFFSET(g, u, bx, by)                                                           \
+        PER_GROUP(u, ug, bx, by)                                                             \
+    }
+#else
+#define COORDINATE_GROUPS(PER_GROUP)                                                         \
+    for (int h = 0; h < PPW; h += CW) {                                                      \
+        const int ug = ub + h;                                                               \
+        const ci u = ug + CLANES;                                                            \
+        cf bx, by;                                                                           \
+        source_offset(u, v, &bx, &by);                                                       \
+        PER_GROUP(u, ug, bx, by)                                                             \
+    }
+#endif
+#define SAMPLE_CW_LAT(g) LAT_GROUP(g, SAMPLE_CW)
+
 /* Undistort one image: dst (H x W x CHANNELS) from src (same size, W >= max(2, PPW)).
  * border: 0 constant (taps outside take border_value), 1 replicate. */
 __kernel void KNAME(DTNAME, CHANNELS)(__global const pix_t *restrict src,
@@ -1422,25 +1585,7 @@ __kernel void KNAME(DTNAME, CHANNELS)(__global const pix_t *restrict src,
                                       const int border, const float border_value)
 {
     ROW_AND_COLUMNS;
-#if CW == VW
-    for (int h = 0; h < PPW; h += VW) {
-        const int uh = ub + h;
-        const ci u = uh + CLANES;
-        cf bx, by;
-        source_offset(u, v, &bx, &by);
-        SAMPLE_VW(u, uh, bx, by)
-    }
-#else
-    const ci u = ub + CLANES;
-    cf bx, by;
-    source_offset(u, v, &bx, &by);
-#ifdef WIDE_SAMPLER
-    if (sample16(src, dst, W, H, u, v, ub, bx, by))
-        return;
-#endif
-    SAMPLE_VW(u.lo, ub, bx.lo, by.lo)
-    SAMPLE_VW(u.hi, ub + VW, bx.hi, by.hi)
-#endif
+    COORDINATE_GROUPS(SAMPLE_CW)
 }
 
 /* VW map entries from column ub */
@@ -1462,24 +1607,19 @@ INLINE void store_maps(__global float *restrict map_x, __global float *restrict 
 #undef STORE
 }
 
+#if CW == VW
+#define STORE_CW(u, ug, bx, by) store_maps(map_x, map_y, W, u, v, ug, bx, by);
+#else
+#define STORE_CW(u, ug, bx, by)                                                              \
+    store_maps(map_x, map_y, W, (u).lo, v, ug, (bx).lo, (by).lo);                            \
+    store_maps(map_x, map_y, W, (u).hi, v, (ug) + VW, (bx).hi, (by).hi);
+#endif
+#define STORE_CW_LAT(g) LAT_GROUP(g, STORE_CW)
+
 /* The source positions the undistort kernel samples, as float32 maps (W >= PPW). */
 __kernel void maps(__global float *restrict map_x, __global float *restrict map_y,
                    const int W, const int H)
 {
     ROW_AND_COLUMNS;
-#if CW == VW
-    for (int h = 0; h < PPW; h += VW) {
-        const int uh = ub + h;
-        const ci u = uh + CLANES;
-        cf bx, by;
-        source_offset(u, v, &bx, &by);
-        store_maps(map_x, map_y, W, u, v, uh, bx, by);
-    }
-#else
-    const ci u = ub + CLANES;
-    cf bx, by;
-    source_offset(u, v, &bx, &by);
-    store_maps(map_x, map_y, W, u.lo, v, ub, bx.lo, by.lo);
-    store_maps(map_x, map_y, W, u.hi, v, ub + VW, bx.hi, by.hi);
-#endif
+    COORDINATE_GROUPS(STORE_CW)
 }

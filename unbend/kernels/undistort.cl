@@ -1448,8 +1448,10 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
 #if CHANNELS == 4
     /* uint8 RGBA: each pixel one 32-bit int, 32 of them (two zmm) per row;
      * tap a and tap b of the 16 lanes one vpermi2d each per row.  Then Eq 2-2
-     * in pixel-vector form, four interleaved pixels per float16 (the weights
-     * repeated per channel), so the result is already interleaved. */
+     * per channel on the 16 lanes (a channel is a byte of each int: shift,
+     * mask, convert), and the four results packed back into the ints, one
+     * 64-byte store: measured 10-14 % faster than four pixels per float16
+     * with the weights repeated per channel (fewer shuffles). */
     typedef struct __attribute__((packed)) { int16 v; } i512_u;
     const int16 ia = wo, ib = wo + 1;
 #define ROWI(n, p) const int16 lo##n = ((__global const i512_u *)(p))->v,                      \
@@ -1461,23 +1463,21 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
     const int16 X0 = select(a0, a1, down), Y0 = select(b0, b1, down);
     const int16 X1 = select(a1, a2, down), Y1 = select(b1, b2, down);
     __global uchar *q = dst + (v * W + ub) * 4;
-    typedef struct __attribute__((packed)) { uchar16 v; } u128_u;
-#define QUARTER(k, lanes, wsel)                                                                 \
-    {                                                                                           \
-        const float16 a0 = __builtin_convertvector(as_uchar16(X0.lanes), float16);             \
-        const float16 b0 = __builtin_convertvector(as_uchar16(Y0.lanes), float16);             \
-        const float16 a1 = __builtin_convertvector(as_uchar16(X1.lanes), float16);             \
-        const float16 b1 = __builtin_convertvector(as_uchar16(Y1.lanes), float16);             \
-        const float16 wxk = wx.wsel, wyk = wy.wsel;                                             \
-        const float16 tp = a0 + wxk * (b0 - a0), bt = a1 + wxk * (b1 - a1);                     \
-        const float16 r = tp + wyk * (bt - tp) + 0.5f;                 /* IN_RANGE_ROUND */     \
-        ((__global u128_u *)(q + 16 * k))->v = __builtin_convertvector(r, uchar16);            \
+    {
+        const uint16 UX0 = as_uint16(X0), UY0 = as_uint16(Y0), UX1 = as_uint16(X1), UY1 = as_uint16(Y1);
+#define CHB(X, k) __builtin_convertvector(((X) >> (8 * (k))) & 0xFFu, float16)
+#define PCH(k) uint16 o##k;                                                                    \
+        {                                                                                      \
+            const float16 a0 = CHB(UX0, k), b0 = CHB(UY0, k), a1 = CHB(UX1, k), b1 = CHB(UY1, k); \
+            const float16 tp = a0 + wx * (b0 - a0), bt = a1 + wx * (b1 - a1);                   \
+            o##k = __builtin_convertvector(tp + wy * (bt - tp) + 0.5f, uint16); /* IN_RANGE_ROUND */ \
+        }
+        PCH(0) PCH(1) PCH(2) PCH(3)
+#undef PCH
+#undef CHB
+        typedef struct __attribute__((packed)) { uint16 v; } u512_u;
+        ((__global u512_u *)q)->v = o0 | (o1 << 8) | (o2 << 16) | (o3 << 24);
     }
-    QUARTER(0, s0123, s0000111122223333)
-    QUARTER(1, s4567, s4444555566667777)
-    QUARTER(2, s89ab, s88889999aaaabbbb)
-    QUARTER(3, scdef, sccccddddeeeeffff)
-#undef QUARTER
 #elif DTYPE == 2
     const int16 ia = wo, ib = wo + 1;
 #define ROWF(n, p) const float16 lo##n = ((__global const v16pix_u *)(p))->v,                   \

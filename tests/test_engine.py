@@ -643,11 +643,11 @@ def test_row_windows_match_the_per_lane_loads(device, monkeypatch, channels, dty
         assert 0.0 < fits.mean() < 1.0, fits.mean()
 
 
-@pytest.mark.parametrize("channels,dtype", [(1, np.uint8), (4, np.uint8), (1, np.uint16),
-                                            (1, np.float32)])
+@pytest.mark.parametrize("channels,dtype", [(1, np.uint8), (3, np.uint8), (4, np.uint8),
+                                            (1, np.uint16), (1, np.float32)])
 def test_wide_sampler_matches_the_8_lane_one(device, monkeypatch, channels, dtype):
-    """The 16-lane sampler (AVX-512BW: grey and uint8 RGBA in one pass on
-    zmm registers, taps from 32-pixel row windows) gives the bytes of the
+    """The 16-lane sampler (AVX-512BW: grey, uint8 RGB and RGBA in one pass on
+    zmm registers, taps from 32-pixel row windows, 21 for RGB) gives the bytes of the
     8-lane sample_store it bypasses (-DNO_WIDE_SAMPLER), on a strong lens
     where some 16-lane groups fit its window and some do not."""
     w, h = 203, 117
@@ -673,9 +673,10 @@ def test_wide_sampler_matches_the_8_lane_one(device, monkeypatch, channels, dtyp
         gx, gy = x0[:, :n].reshape(h, -1, 16), y0[:, :n].reshape(h, -1, 16)
         ylo = np.minimum(gy[..., 0], gy[..., 15])
         inside = (gx >= 0).all(-1) & (gx <= w - 2).all(-1) & (gy >= 0).all(-1) & (gy <= h - 2).all(-1)
-        fits = inside & (np.all((gx - gx[..., :1] >= 0) & (gx - gx[..., :1] <= 30), axis=-1)
+        span, room = (19, 22) if channels == 3 else (30, 32)
+        fits = inside & (np.all((gx - gx[..., :1] >= 0) & (gx - gx[..., :1] <= span), axis=-1)
                          & np.all((gy - ylo[..., None] >= 0) & (gy - ylo[..., None] <= 1), axis=-1)
-                         & (ylo + 2 <= h - 1) & (gx[..., 0] + 32 <= w))
+                         & (ylo + 2 <= h - 1) & (gx[..., 0] + room <= w))
         assert 0.0 < fits.mean() < 1.0, fits.mean()
 
 

@@ -1382,7 +1382,20 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
 #if __has_builtin(__builtin_ia32_vpermi2vard512)
 #define WIDE_SAMPLER 1
 #endif
+#elif CHANNELS == 3 && DTYPE == 0
+#if __has_builtin(__builtin_ia32_vpermi2varhi512)
+#define WIDE_SAMPLER 1
 #endif
+#endif
+#endif
+/* the window: every lane's pair within WSPAN pixels of the first lane's, and
+ * WROOM pixels of each row from there (uint8 RGB: 64 bytes, 21 pixels) */
+#if CHANNELS == 3
+#define WSPAN 19u
+#define WROOM 22
+#else
+#define WSPAN 30u
+#define WROOM 32
 #endif
 #ifdef WIDE_SAMPLER
 /* IN_RANGE_ROUND: the integer results are rounded half up, as SAT_ROUND,
@@ -1424,10 +1437,10 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
     const int16 x0 = u + fx, y0 = v + fy;
     const int wxlo = x0.s0, wylo = min(y0.s0, y0.sf);
     const int16 wo = x0 - wxlo, wdy = y0 - wylo;
-    const int16 ok = (as_uint16(wo) <= (uint16)(30u)) & (as_uint16(wdy) <= (uint16)(1u));
+    const int16 ok = (as_uint16(wo) <= (uint16)(WSPAN)) & (as_uint16(wdy) <= (uint16)(1u));
     if (!((as_ulong(convert_char8(ok.lo)) == 0xFFFFFFFFFFFFFFFFUL) &
           (as_ulong(convert_char8(ok.hi)) == 0xFFFFFFFFFFFFFFFFUL) &
-          (wylo + 2 <= H - 1) & (wxlo + 32 <= W)))
+          (wylo + 2 <= H - 1) & (wxlo + WROOM <= W)))
         return 0;
     const float16 wx = bx - __builtin_convertvector(fx, float16);
     const float16 wy = by - __builtin_convertvector(fy, float16);
@@ -1442,7 +1455,7 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
     if (wylo + 4 < H) {
         __global const uchar *pf = (__global const uchar *)(row + 4 * W * CHANNELS);
         __builtin_prefetch(pf);
-        __builtin_prefetch(pf + 32 * CHANNELS * sizeof(pix_t) - 1);
+        __builtin_prefetch(pf + WROOM * CHANNELS * sizeof(pix_t) - 1);
     }
 #endif
 #if CHANNELS == 4
@@ -1478,6 +1491,58 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
         typedef struct __attribute__((packed)) { uint16 v; } u512_u;
         ((__global u512_u *)q)->v = o0 | (o1 << 8) | (o2 << 16) | (o3 << 24);
     }
+#elif CHANNELS == 3
+    /* uint8 RGB: 64 bytes of each row widened to 64 16-bit values (two
+     * zmm); per channel one vpermi2w per row gives tap a (lanes 0-15) and
+     * tap b (16-31) of the 16 lanes.  Eq 2-2 per channel, the results packed
+     * as R | G << 8 | B << 16 per lane and squeezed to 48 bytes by one byte
+     * shuffle (32- and 16-byte stores). */
+    typedef uchar w64uc __attribute__((vector_size(64)));
+    typedef struct __attribute__((packed)) { w64uc v; } w64uc_u;
+    const int16 w3 = 3 * wo;
+    const w32s i0 = __builtin_convertvector(CAT16(w3, w3 + 3), w32s);
+    const w32s i1 = i0 + (short)1, i2 = i0 + (short)2;
+    const w32s dn = __builtin_convertvector(CAT16(down, down), w32s);
+#define ROW3(n, p) const w64uc rb##n = ((__global const w64uc_u *)(p))->v;                        \
+    const w32s lo##n = __builtin_convertvector(__builtin_shufflevector(rb##n, rb##n,             \
+        0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23,     \
+        24, 25, 26, 27, 28, 29, 30, 31), w32s);                                                   \
+    const w32s hi##n = __builtin_convertvector(__builtin_shufflevector(rb##n, rb##n,             \
+        32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50, 51, 52, 53,   \
+        54, 55, 56, 57, 58, 59, 60, 61, 62, 63), w32s);
+    ROW3(0, row) ROW3(1, row + 3 * W) ROW3(2, row + 6 * W)
+#undef ROW3
+#define CH3(c) uint16 o##c;                                                                       \
+    {                                                                                             \
+        const w32s r0 = __builtin_ia32_vpermi2varhi512(lo0, i##c, hi0);                           \
+        const w32s r1 = __builtin_ia32_vpermi2varhi512(lo1, i##c, hi1);                           \
+        const w32s r2 = __builtin_ia32_vpermi2varhi512(lo2, i##c, hi2);                           \
+        const w32s top = r0 ^ ((r0 ^ r1) & dn), bot = r1 ^ ((r1 ^ r2) & dn);                      \
+        const float16 a0 = __builtin_convertvector(LO16(top), float16);                           \
+        const float16 b0 = __builtin_convertvector(HI16(top), float16);                           \
+        const float16 a1 = __builtin_convertvector(LO16(bot), float16);                           \
+        const float16 b1 = __builtin_convertvector(HI16(bot), float16);                           \
+        const float16 tp = a0 + wx * (b0 - a0), bt = a1 + wx * (b1 - a1);                          \
+        o##c = __builtin_convertvector(tp + wy * (bt - tp) + 0.5f, uint16);  /* IN_RANGE_ROUND */ \
+    }
+    CH3(0) CH3(1) CH3(2)
+#undef CH3
+    const uint16 packed = o0 | (o1 << 8) | (o2 << 16);
+    const w64uc pb = (w64uc)packed;
+    const w64uc o48 = __builtin_shufflevector(pb, pb,
+        0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, 16, 17, 18, 20, 21, 22, 24, 25, 26, 28, 29, 30,
+        32, 33, 34, 36, 37, 38, 40, 41, 42, 44, 45, 46, 48, 49, 50, 52, 53, 54, 56, 57, 58, 60, 61, 62,
+        -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1);
+    typedef uchar w32uc __attribute__((vector_size(32)));
+    typedef struct __attribute__((packed)) { w32uc v; } w32uc_u;
+    typedef uchar w16uc __attribute__((vector_size(16)));
+    typedef struct __attribute__((packed)) { w16uc v; } w16uc_u;
+    __global uchar *q = dst + (v * W + ub) * 3;
+    ((__global w32uc_u *)q)->v = __builtin_shufflevector(o48, o48,
+        0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23,
+        24, 25, 26, 27, 28, 29, 30, 31);
+    ((__global w16uc_u *)(q + 32))->v = __builtin_shufflevector(o48, o48,
+        32, 33, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 47);
 #elif DTYPE == 2
     const int16 ia = wo, ib = wo + 1;
 #define ROWF(n, p) const float16 lo##n = ((__global const v16pix_u *)(p))->v,                   \

@@ -226,6 +226,16 @@ def test_kernel_op_count_follows_the_kernel_shape(device):
     assert B._brown_ops(3, 2, "none", True) - B._brown_ops(2, 2, "none", True) == 4
     assert B._newton_ops(3, 2, "none") - B._newton_ops(2, 2, "none") == 4
     assert B._newton_ops(3, 2, "none") < B._newton_ops(3, 3, "none")
+    # the Newton lattice (CPU frames >= LATTICE_MIN_WIDTH): the steps at a quarter of the pixels
+    wide = (1024, 16)
+    Lw = 0.5 * math.hypot(*wide)
+    fw = BrownModel((511.6, 7.7), (0.05 / Lw ** 2,), (1e-3 / Lw, -1e-3 / Lw))
+    u = Undistorter(Calibration(wide, fw), refine=1, device=device)
+    o = B.kernel_ops_per_pixel(u)
+    assert o["newton_lattice"] == u.newton_lattice
+    if u.newton_lattice:
+        closed = o0["coordinates"] - 2
+        assert o["coordinates"] == round(closed + (closed + step + 2) / 4 + 10 + 2)
 
 
 def test_bench_cli_rejects_bad_options(capsys):

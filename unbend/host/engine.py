@@ -459,9 +459,10 @@ class Undistorter:
         else:
             rx, ry, ok = _reference(self.forward, self.inverse, self.size, self.scale, stride)
         mx, my = self._run_maps(self._cl.Kernel(program, "maps"))
-        mx = mx[::stride, ::stride].astype(np.float64)
-        my = my[::stride, ::stride].astype(np.float64)
-        e = np.hypot(mx - rx, my - ry)[ok]
+        with np.errstate(invalid="ignore", over="ignore"):   # non-finite maps: an infinite error
+            mx = mx[::stride, ::stride].astype(np.float64)
+            my = my[::stride, ::stride].astype(np.float64)
+            e = np.hypot(mx - rx, my - ry)[ok]
         if e.size == 0:
             raise CalibrationError("the forward model cannot be inverted anywhere on the output frame")
         return {"rms_px": float(np.sqrt(np.mean(e * e))), "max_px": float(e.max()),
@@ -509,6 +510,13 @@ class Undistorter:
     def _launch_size(self):
         """(global, local) sizes: PPW pixels per work item, rounded up to whole
         work-groups (the kernel clamps, so extra items redo edge pixels)."""
+        key = (self.size, self.pixels_per_item, LOCAL_SIZE)
+        cached = getattr(self, "_launch", None)
+        if cached is None or cached[0] != key:
+            self._launch = (key, self._compute_launch_size())
+        return self._launch[1]
+
+    def _compute_launch_size(self):
         w, h = self.size
         lx, ly = LOCAL_SIZE
         ppw = self.pixels_per_item
@@ -607,9 +615,17 @@ class Undistorter:
         return out
 
     def _set_args(self, src_g, dst_g) -> None:
-        w, h = self.size
-        self._knl.set_args(src_g, dst_g, np.int32(w), np.int32(h),
-                           np.int32(BORDERS[self.border]), np.float32(self.border_value))
+        """The frame buffers; the scalar arguments once (set_args costs about
+        0.15 ms a call on PoCL, two set_arg calls a few microseconds)."""
+        knl = self._knl
+        if not getattr(self, "_scalars_set", False):
+            w, h = self.size
+            knl.set_args(src_g, dst_g, np.int32(w), np.int32(h),
+                         np.int32(BORDERS[self.border]), np.float32(self.border_value))
+            self._scalars_set = True
+        else:
+            knl.set_arg(0, src_g)
+            knl.set_arg(1, dst_g)
 
     def _wrap(self, flags, array):
         """A USE_HOST_PTR buffer over ``array`` (C-contiguous): no device memory."""
@@ -642,10 +658,14 @@ class Undistorter:
         try:
             self._set_args(src_g, dst_g)
             self.last_event = cl.enqueue_nd_range_kernel(q, self._knl, gsize, lsize)
-            m, _ = cl.enqueue_map_buffer(q, dst_g, cl.map_flags.READ, 0, target.shape,
-                                         self.dtype, wait_for=[self.last_event])
+            # not blocking: the kernel, the map and the unmap are waited for once
+            # (measured 0.1 ms less a call than a blocking map on PoCL)
+            m, map_ev = cl.enqueue_map_buffer(q, dst_g, cl.map_flags.READ, 0, target.shape,
+                                              self.dtype, wait_for=[self.last_event],
+                                              is_blocking=False)
             try:
                 if m.__array_interface__["data"][0] != target.__array_interface__["data"][0]:
+                    map_ev.wait()
                     np.copyto(target, m)         # a runtime that kept its own copy
             finally:
                 m.base.release(q)
@@ -673,6 +693,15 @@ class Undistorter:
         q.finish()
 
     # ----------------------------------------------------------------- info
+    @property
+    def newton_lattice(self) -> bool:
+        """Whether the kernel runs its Newton steps on the lattice (16 points per
+        64-pixel work item, the correction interpolated; undistort.cl), rather
+        than at every pixel: Brown calibrations with refine > 0 on CPU frames
+        at least LATTICE_MIN_WIDTH wide.  ``mapping_error`` measures the
+        kernel either way."""
+        return self.pixels_per_item == 64 and self.refine > 0 and self.opencv is None
+
     def info(self) -> dict:
         """A summary for logs and ``unbend info``."""
         return {
@@ -691,6 +720,7 @@ class Undistorter:
             "zero_copy": self.zero_copy,
             "vector_width": self.vector_width,
             "pixels_per_item": self.pixels_per_item,
+            "newton_lattice": self.newton_lattice,
             "memory_bytes": int(getattr(self, "_buffer_bytes", 0)),
         }
 

@@ -506,16 +506,21 @@ def kernel_ops_per_pixel(und) -> dict:
     if und.inverse is None:
         return None
     inv, fwd = und.inverse, und.forward
-    coords = 3 + 2                                      # ax = u - CXI - CXF; tx, + DCX
-    coords += _brown_ops(len(inv.radial), len(inv.tangential), inv.gain.kind, False)
-    coords += und.refine * _newton_ops(len(fwd.radial), len(fwd.tangential), fwd.gain.kind)
-    coords += 2 + (2 if und.scale != 1.0 else 0)       # LEN * d (+ ax * SM1)
+    closed = 3 + 2                                      # ax = u - CXI - CXF; tx, + DCX
+    closed += _brown_ops(len(inv.radial), len(inv.tangential), inv.gain.kind, False)
+    newton = und.refine * _newton_ops(len(fwd.radial), len(fwd.tangential), fwd.gain.kind)
+    if getattr(und, "newton_lattice", False):
+        # 16 lattice points per 64 pixels: the closed form and the steps there,
+        # the correction (2); per pixel two picks, a lerp and an add per coordinate
+        newton = (closed + newton + 2) * 16 / 64 + 2 * 5
+    coords = int(round(closed + newton + 2 + (2 if und.scale != 1.0 else 0)))   # LEN * d (+ ax * SM1)
     sample = 11                                         # interior test (4 compares, 3 ands, converts)
     sample += 12 + 7                                    # floor, weights; tap indices
     per_channel = 9 + (5 if und.dtype.kind != "f" else 0)   # 3 lerps (+ round, saturate, convert)
     unpack = 3 * 4 * und.channels if und.dtype == np.uint8 else 4 * und.channels
     total = coords + sample + unpack + per_channel * und.channels
-    return {"ops_per_px": int(total), "coordinates": int(coords), "refine": int(und.refine),
+    return {"ops_per_px": int(total), "coordinates": coords,
+            "refine": int(und.refine), "newton_lattice": bool(getattr(und, "newton_lattice", False)),
             "sampling": int(sample + unpack + per_channel * und.channels),
             "method": "counted from undistort.cl's expressions (kernel_ops_per_pixel); "
                       "a lower bound"}

@@ -761,6 +761,34 @@ def test_newton_lattice_matches_per_pixel_newton(device, monkeypatch):
     assert small.pixels_per_item == 16
 
 
+@pytest.mark.parametrize("spec,framing", [("R3P2", "same"), ("R", "same"), ("R5", "fit"),
+                                          ("R3P2 shifted", "fill"), ("R2P3", "same")])
+def test_row_polynomial_closed_form_matches_brown_eval(device, monkeypatch, spec, framing):
+    """The closed-form inverse evaluated as per-row polynomials in x^2
+    (ROW_POLY: radial terms, P1 P2 or none, no gain) gives the positions of
+    brown_eval (-DNO_ROW_POLY) within 4 float32 ulps, with and without a
+    Newton step, an inverse centred off the forward centre (a stored inverse
+    may be) and a framing scale; other shapes (P3) build brown_eval either way."""
+    from unbend.calib.inverse import fit_inverse
+
+    base = _strong_calibration()
+    fit = fit_inverse(base.forward, base.image_size, framing, spec=spec.split()[0])
+    inv = fit.model
+    if spec.endswith("shifted"):
+        inv = inv.replace(centre=(inv.centre[0] + 0.7, inv.centre[1] - 0.4))
+    cal = Calibration(base.image_size, base.forward, inv, fit.domain)
+    real = engine_mod.get_program
+    for refine in (0, 1):
+        fast = Undistorter(cal, refine=refine, framing=framing, device=device)
+        with monkeypatch.context() as m:
+            m.setattr(engine_mod, "get_program",
+                      lambda ctx, src, opts=(): real(ctx, src, list(opts) + ["-DNO_ROW_POLY=1"]))
+            plain = Undistorter(cal, refine=refine, framing=framing, device=device)
+        d = _close_maps(fast.maps(), plain.maps(), ULPS_4)
+        if spec == "R2P3":
+            assert d == 0.0          # the same code path
+
+
 @pytest.mark.parametrize("lens", ["plain", "p3", "gain"])
 def test_written_out_newton_step_matches_the_generic_one(device, monkeypatch, lens):
     """The Newton step written out for the common forward model (radial, P1 P2,

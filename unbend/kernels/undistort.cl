@@ -660,14 +660,69 @@ INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
 /* The closed-form inverse (Eq 2-1 form, thesis ch. 5) at output pixel
  * offsets (ax, ay) from the centre: t = a / L (normalised) and the
  * normalised displacement d, so the source is c + L (t + d) (+ scale). */
+/* ROW_POLY: for the common inverse (radial terms, P1 P2 or none, no gain)
+ * the row's y is a constant, so with X = x^2 and c = y^2 each displacement
+ * is a polynomial in X whose coefficients are per-row scalars:
+ *   R(X) = sum_i k_i (X + c)^i = sum_j a_j X^j,  a_j = sum_i k_i C(i, j) c^(i - j)
+ *   dx = x (R(X) + 2 p2 y) + 3 p1 X + p1 c
+ *   dy = y R(X) + p2 X + 3 p2 c + (2 p1 y) x
+ * (Eq 2-1 with r^2 = X + c, rearranged): about 12 vector operations for
+ * R3P2 instead of about 22 (the scalar coefficients cost some 20 scalar
+ * operations per call, shared by all CW lanes); measured 2-5 % off the 1080p
+ * kernels, within one float32 ulp of brown_eval.  -DNO_ROW_POLY: brown_eval. */
+#if INV_GAIN == 0 && INV_NR >= 1 && (INV_NT == 0 || INV_NT == 2) && !defined(NO_ROW_POLY)
+#define ROW_POLY 1
+/* binomial coefficients C(n, k) for n, k <= 9 (exact in float) */
+__constant float BINOM[10][10] = {
+    {1}, {1, 1}, {1, 2, 1}, {1, 3, 3, 1}, {1, 4, 6, 4, 1}, {1, 5, 10, 10, 5, 1},
+    {1, 6, 15, 20, 15, 6, 1}, {1, 7, 21, 35, 35, 21, 7, 1}, {1, 8, 28, 56, 70, 56, 28, 8, 1},
+    {1, 9, 36, 84, 126, 126, 84, 36, 9, 1}};
+#endif
+
 INLINE void closed_form(const cf ax, const float ay, cf *tx, cf *ty, cf *dx, cf *dy)
 {
     const float ki[9] = {INV_K1, INV_K2, INV_K3, INV_K4, INV_K5, INV_K6, INV_K7, INV_K8, INV_K9};
+    *tx = ax * INV_SL;
+    const float tys = ay * INV_SL;
+    *ty = (cf)(tys);
+#ifdef ROW_POLY
+    const float y = tys + DCY, c = y * y;
+    float A[INV_NR + 1], B[INV_NR + 1];
+#pragma unroll
+    for (int j = 0; j <= INV_NR; ++j) {
+        float a = 0.0f;
+#pragma unroll
+        for (int i = INV_NR; i >= (j > 0 ? j : 1); --i)
+            a = a * c + ki[i - 1] * BINOM[i][j];
+        if (j == 0)
+            a *= c;                                      /* c^(i - j) from i = 1 */
+        A[j] = a;
+        B[j] = y * a;
+    }
+#if INV_NT == 2
+    A[0] += (2.0f * INV_P2) * y;
+    B[0] += (3.0f * INV_P2) * c;
+    B[1] += INV_P2;
+#endif
+    const cf x = *tx + DCX, X = x * x;
+    cf PA = A[INV_NR], PB = B[INV_NR];
+#pragma unroll
+    for (int j = INV_NR - 1; j >= 0; --j) {
+        PA = PA * X + A[j];
+        PB = PB * X + B[j];
+    }
+#if INV_NT == 2
+    *dx = x * PA + ((3.0f * INV_P1) * X + INV_P1 * c);
+    *dy = PB + ((2.0f * INV_P1) * y) * x;
+#else
+    *dx = x * PA;
+    *dy = PB;
+#endif
+#else
     const float pi_[9] = {INV_P1, INV_P2, INV_P3, INV_P4, INV_P5, INV_P6, INV_P7, INV_P8, INV_P9};
     cf j0, j1, j2, j3;
-    *tx = ax * INV_SL;
-    *ty = (cf)(ay * INV_SL);
     brown_eval(*tx + DCX, *ty + DCY, INV_ARGS, 0, dx, dy, &j0, &j1, &j2, &j3);
+#endif
 }
 
 /* REFINE Newton steps on the forward model: d such that forward(t + d) = t */

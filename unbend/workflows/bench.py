@@ -507,7 +507,12 @@ def kernel_ops_per_pixel(und) -> dict:
         return None
     inv, fwd = und.inverse, und.forward
     closed = 3 + 2                                      # ax = u - CXI - CXF; tx, + DCX
-    closed += _brown_ops(len(inv.radial), len(inv.tangential), inv.gain.kind, False)
+    nr, nt = len(inv.radial), len(inv.tangential)
+    if inv.gain.kind == "none" and nr >= 1 and nt in (0, 2):
+        # ROW_POLY: X = x^2, two Horner chains in X, the P1 / P2 terms
+        closed += 1 + 2 * nr + (3 if nt == 2 else 1)
+    else:
+        closed += _brown_ops(nr, nt, inv.gain.kind, False)
     newton = und.refine * _newton_ops(len(fwd.radial), len(fwd.tangential), fwd.gain.kind)
     if getattr(und, "newton_lattice", False):
         # 16 lattice points per 64 pixels: the closed form and the steps there,

@@ -603,21 +603,19 @@ def test_maps_are_what_the_kernel_samples(device, lens, framing):
     assert np.abs(out[..., 1] - my)[inside].max() < 1e-4
 
 
-@pytest.mark.parametrize("channels,dtype", [(1, np.uint8), (3, np.uint8), (4, np.uint8),
-                                            (1, np.uint16), (1, np.float32)])
-def test_row_windows_match_the_per_lane_loads(device, monkeypatch, channels, dtype):
-    """The uint8 grey, RGB and RGBA, uint16 grey and float32 grey fast paths (row
-    windows + byte shuffles or float permutes, x86 only) read exactly the taps
-    the per-lane loads read: outputs are
-    bit-identical to the same kernel built with -DNO_ROW_WINDOWS, on a strong
-    lens where some 8-lane groups fit the windows and some do not (counted
-    from the engine's maps)."""
+def _fast_path_is_bit_identical(device, monkeypatch, channels, dtype, option, lanes, span, room,
+                                seed, applies):
+    """A fast sampling path gives exactly the bytes of the kernel built with
+    ``option`` (which turns it off), on a strong lens where some groups of
+    ``lanes`` pixels fit its window (every lane's pair within ``span`` pixels
+    of the first lane's, two top rows, ``room`` pixels of row) and some do
+    not, counted from the engine's maps (where ``applies(engine)``)."""
     w, h = 203, 117
     L = 0.5 * math.hypot(w, h)
     cal = Calibration((w, h), BrownModel((w / 2 + 9.3, h / 2 - 5.1), (0.35 / L ** 2, 0.1 / L ** 4),
                                          (4e-3 / L, -3e-3 / L)))
     shape = (h, w) if channels == 1 else (h, w, channels)
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(seed)
     img = (rng.random(shape).astype(dtype) if dtype == np.float32 else
            rng.integers(0, np.iinfo(dtype).max, shape, endpoint=True, dtype=dtype))
     # 'fill': output edges map to the source edges, where the windows would
@@ -626,58 +624,44 @@ def test_row_windows_match_the_per_lane_loads(device, monkeypatch, channels, dty
                        device=device)
     real = engine_mod.get_program
     monkeypatch.setattr(engine_mod, "get_program",
-                        lambda ctx, src, opts=(): real(ctx, src, list(opts) + ["-DNO_ROW_WINDOWS=1"]))
+                        lambda ctx, src, opts=(): real(ctx, src, list(opts) + [option]))
     plain = Undistorter(cal, channels=channels, dtype=dtype, refine=1, framing="fill",
                         device=device)
     assert np.array_equal(fast(img), plain(img))
-    if fast.vector_width == 8:
+    if applies(fast):
         mx, my = fast.maps()
         x0, y0 = np.floor(mx).astype(int), np.floor(my).astype(int)
-        n = (w // 8) * 8
-        gx, gy = x0[:, :n].reshape(h, -1, 8), y0[:, :n].reshape(h, -1, 8)
-        ylo = np.minimum(gy[..., 0], gy[..., 7])
-        span, room = (14, 16) if channels == 1 else (8, 11)
-        fits = (np.all((gx - gx[..., :1] >= 0) & (gx - gx[..., :1] <= span), axis=-1)
-                & np.all((gy - ylo[..., None] >= 0) & (gy - ylo[..., None] <= 1), axis=-1)
-                & (ylo + 2 <= h - 1) & (gx[..., 0] + room <= w))
+        n = (w // lanes) * lanes
+        gx, gy = x0[:, :n].reshape(h, -1, lanes), y0[:, :n].reshape(h, -1, lanes)
+        ylo = np.minimum(gy[..., 0], gy[..., -1])
+        inside = (gx >= 0).all(-1) & (gx <= w - 2).all(-1) & (gy >= 0).all(-1) & (gy <= h - 2).all(-1)
+        fits = inside & (np.all((gx - gx[..., :1] >= 0) & (gx - gx[..., :1] <= span), axis=-1)
+                         & np.all((gy - ylo[..., None] >= 0) & (gy - ylo[..., None] <= 1), axis=-1)
+                         & (ylo + 2 <= h - 1) & (gx[..., 0] + room <= w))
         assert 0.0 < fits.mean() < 1.0, fits.mean()
+
+
+@pytest.mark.parametrize("channels,dtype", [(1, np.uint8), (3, np.uint8), (4, np.uint8),
+                                            (1, np.uint16), (1, np.float32)])
+def test_row_windows_match_the_per_lane_loads(device, monkeypatch, channels, dtype):
+    """The 8-lane uint8 grey, RGB and RGBA, uint16 grey and float32 grey fast
+    paths (row windows + byte shuffles or float permutes, x86 only) read
+    exactly the taps the per-lane loads read: outputs bit-identical to the
+    kernel built with -DNO_ROW_WINDOWS."""
+    span, room = (14, 16) if channels == 1 else (8, 11)
+    _fast_path_is_bit_identical(device, monkeypatch, channels, dtype, "-DNO_ROW_WINDOWS=1", 8,
+                                span, room, 5, lambda u: u.vector_width == 8)
 
 
 @pytest.mark.parametrize("channels,dtype", [(1, np.uint8), (3, np.uint8), (4, np.uint8),
                                             (1, np.uint16), (1, np.float32)])
 def test_wide_sampler_matches_the_8_lane_one(device, monkeypatch, channels, dtype):
     """The 16-lane sampler (AVX-512BW: grey, uint8 RGB and RGBA in one pass on
-    zmm registers, taps from 32-pixel row windows, 21 for RGB) gives the bytes of the
-    8-lane sample_store it bypasses (-DNO_WIDE_SAMPLER), on a strong lens
-    where some 16-lane groups fit its window and some do not."""
-    w, h = 203, 117
-    L = 0.5 * math.hypot(w, h)
-    cal = Calibration((w, h), BrownModel((w / 2 + 9.3, h / 2 - 5.1), (0.35 / L ** 2, 0.1 / L ** 4),
-                                         (4e-3 / L, -3e-3 / L)))
-    shape = (h, w) if channels == 1 else (h, w, channels)
-    rng = np.random.default_rng(6)
-    img = (rng.random(shape).astype(dtype) if dtype == np.float32 else
-           rng.integers(0, np.iinfo(dtype).max, shape, endpoint=True, dtype=dtype))
-    fast = Undistorter(cal, channels=channels, dtype=dtype, refine=1, framing="fill",
-                       device=device)
-    real = engine_mod.get_program
-    monkeypatch.setattr(engine_mod, "get_program",
-                        lambda ctx, src, opts=(): real(ctx, src, list(opts) + ["-DNO_WIDE_SAMPLER=1"]))
-    plain = Undistorter(cal, channels=channels, dtype=dtype, refine=1, framing="fill",
-                        device=device)
-    assert np.array_equal(fast(img), plain(img))
-    if fast.pixels_per_item >= 16:
-        mx, my = fast.maps()
-        x0, y0 = np.floor(mx).astype(int), np.floor(my).astype(int)
-        n = (w // 16) * 16
-        gx, gy = x0[:, :n].reshape(h, -1, 16), y0[:, :n].reshape(h, -1, 16)
-        ylo = np.minimum(gy[..., 0], gy[..., 15])
-        inside = (gx >= 0).all(-1) & (gx <= w - 2).all(-1) & (gy >= 0).all(-1) & (gy <= h - 2).all(-1)
-        span, room = (19, 22) if channels == 3 else (30, 32)
-        fits = inside & (np.all((gx - gx[..., :1] >= 0) & (gx - gx[..., :1] <= span), axis=-1)
-                         & np.all((gy - ylo[..., None] >= 0) & (gy - ylo[..., None] <= 1), axis=-1)
-                         & (ylo + 2 <= h - 1) & (gx[..., 0] + room <= w))
-        assert 0.0 < fits.mean() < 1.0, fits.mean()
+    zmm registers, taps from 32-pixel row windows, 21 for RGB) gives the bytes
+    of the 8-lane sample_store it bypasses (-DNO_WIDE_SAMPLER)."""
+    span, room = (19, 22) if channels == 3 else (30, 32)
+    _fast_path_is_bit_identical(device, monkeypatch, channels, dtype, "-DNO_WIDE_SAMPLER=1", 16,
+                                span, room, 6, lambda u: u.pixels_per_item >= 16)
 
 
 def _strong_calibration(w=203, h=117, gain=None, tangential=(4e-3, -3e-3)):
@@ -718,6 +702,25 @@ def test_sixteen_pixels_per_item_match_eight(device, monkeypatch, channels, dtyp
         assert np.abs(a - b).max() <= 1e-4
     else:
         assert np.abs(a.astype(int) - b.astype(int)).max() <= 1
+
+
+def test_cpu_launch_pads_rows_least(device):
+    """CPU launches: the global size covers every work item once rounded up
+    to whole work-groups, and the work-group width is the one (up to twice
+    LOCAL_SIZE's) that pads a row least: 1920 px at 64 per item is one group
+    of 30 items; other devices keep LOCAL_SIZE."""
+    import pyopencl as cl
+
+    for w in (1920, 1100, 203):
+        u = Undistorter(_strong_calibration(w=w, h=16), refine=1, device=device)
+        (gx, gy), (lx, ly) = u._launch_size()
+        items = -(-w // u.pixels_per_item)
+        assert gx % lx == 0 and gy % ly == 0 and gx >= items and gy >= 16
+        if u.device.type & cl.device_type.CPU:
+            cap = min(2 * engine_mod.LOCAL_SIZE[0], items)
+            assert gx - items == min(-(-items // n) * n - items for n in range(1, cap + 1))
+            if w == 1920 and u.pixels_per_item == 64:
+                assert (gx, lx) == (30, 30)
 
 
 def test_newton_lattice_matches_per_pixel_newton(device, monkeypatch):

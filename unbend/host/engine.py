@@ -521,9 +521,13 @@ class Undistorter:
         lx, ly = LOCAL_SIZE
         ppw = self.pixels_per_item
         gx = (w + ppw - 1) // ppw
-        # the widest work-group up to twice LOCAL_SIZE's that pads the row least
-        # (1920 px at 64 per item: 30 items, one group of 30, not 32)
-        lx = min(range(1, min(2 * lx, gx) + 1), key=lambda n: (-(-gx // n) * n - gx, -n))
+        if self.device.type & self._cl.device_type.CPU:
+            # the widest work-group up to twice LOCAL_SIZE's that pads the row
+            # least (1920 px at 64 per item: 30 items, one group of 30, not 32);
+            # GPUs keep LOCAL_SIZE (a multiple of their SIMD width)
+            lx = min(range(1, min(2 * lx, gx) + 1), key=lambda n: (-(-gx // n) * n - gx, -n))
+        else:
+            lx = min(lx, gx)
         ly = min(ly, h)
         return ((gx + lx - 1) // lx * lx, (h + ly - 1) // ly * ly), (lx, ly)
 

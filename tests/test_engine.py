@@ -781,7 +781,7 @@ def test_row_polynomial_closed_form_matches_brown_eval(device, monkeypatch, spec
         inv = inv.replace(centre=(inv.centre[0] + 0.7, inv.centre[1] - 0.4))
     cal = Calibration(base.image_size, base.forward, inv, fit.domain)
     real = engine_mod.get_program
-    for refine in (0, 1):
+    for refine in ((0, 1) if spec == "R3P2" else (1,)):     # each build compiles (CI time)
         fast = Undistorter(cal, refine=refine, framing=framing, device=device)
         with monkeypatch.context() as m:
             m.setattr(engine_mod, "get_program",

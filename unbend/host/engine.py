@@ -329,6 +329,11 @@ class Undistorter:
         self._maps_program = self._build(self.refine, image=False)
         kname = "undistort_%s_c%d" % ({0: "u8", 1: "u16", 2: "f32"}[DTYPES[dt]], self.channels)
         self._knl = cl.Kernel(self._program, kname)
+        # the scalar arguments once; _set_args sets the two frame buffers per call
+        self._knl.set_arg(2, np.int32(w))
+        self._knl.set_arg(3, np.int32(h))
+        self._knl.set_arg(4, np.int32(BORDERS[self.border]))
+        self._knl.set_arg(5, np.float32(self.border_value))
         self._maps_knl = cl.Kernel(self._maps_program, "maps")
 
     # ------------------------------------------------------------ memory
@@ -619,17 +624,11 @@ class Undistorter:
         return out
 
     def _set_args(self, src_g, dst_g) -> None:
-        """The frame buffers; the scalar arguments once (set_args costs about
-        0.15 ms a call on PoCL, two set_arg calls a few microseconds)."""
-        knl = self._knl
-        if not getattr(self, "_scalars_set", False):
-            w, h = self.size
-            knl.set_args(src_g, dst_g, np.int32(w), np.int32(h),
-                         np.int32(BORDERS[self.border]), np.float32(self.border_value))
-            self._scalars_set = True
-        else:
-            knl.set_arg(0, src_g)
-            knl.set_arg(1, dst_g)
+        """The frame buffers (the scalar arguments are set once, in __init__:
+        set_args costs about 0.15 ms a call on PoCL, two set_arg calls a few
+        microseconds)."""
+        self._knl.set_arg(0, src_g)
+        self._knl.set_arg(1, dst_g)
 
     def _wrap(self, flags, array):
         """A USE_HOST_PTR buffer over ``array`` (C-contiguous): no device memory."""

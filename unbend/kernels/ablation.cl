@@ -668,18 +668,27 @@ __kernel void copy_words(__global const uint4 *restrict src, __global uint4 *res
  * per work item, ITERS iterations (a = a * m + c: 2 operations per lane,
  * 128 per iteration), so the compiler can neither fold nor serialise them.
  * One result per work item is stored so nothing is dead code. */
+/* eight chains of type T named a0..a7, started at s + 0.1 .. 0.8 (+ o) */
+#define FMA_CHAINS(T, a, o) T a##0 = s + (0.1f + (o)), a##1 = s + (0.2f + (o)),            \
+                                a##2 = s + (0.3f + (o)), a##3 = s + (0.4f + (o)),            \
+                                a##4 = s + (0.5f + (o)), a##5 = s + (0.6f + (o)),            \
+                                a##6 = s + (0.7f + (o)), a##7 = s + (0.8f + (o))
+#define FMA_STEP(a) a##0 = a##0 * m + c; a##1 = a##1 * m + c; a##2 = a##2 * m + c;         \
+                    a##3 = a##3 * m + c; a##4 = a##4 * m + c; a##5 = a##5 * m + c;         \
+                    a##6 = a##6 * m + c; a##7 = a##7 * m + c
+#define FMA_SUM(a) ((a##0 + a##1) + (a##2 + a##3) + (a##4 + a##5) + (a##6 + a##7))
+#define STORE_SUM8(t) out[get_global_id(0)] = (t).s0 + (t).s1 + (t).s2 + (t).s3 +          \
+                                              (t).s4 + (t).s5 + (t).s6 + (t).s7
 __kernel void fma_peak(__global float *restrict out, const float m, const float c,
                        const int iters)
 {
     const float s = (float)get_global_id(0) * 1e-7f;
-    float8 a0 = s + 0.1f, a1 = s + 0.2f, a2 = s + 0.3f, a3 = s + 0.4f;
-    float8 a4 = s + 0.5f, a5 = s + 0.6f, a6 = s + 0.7f, a7 = s + 0.8f;
+    FMA_CHAINS(float8, a, 0.0f);
     for (int i = 0; i < iters; ++i) {
-        a0 = a0 * m + c; a1 = a1 * m + c; a2 = a2 * m + c; a3 = a3 * m + c;
-        a4 = a4 * m + c; a5 = a5 * m + c; a6 = a6 * m + c; a7 = a7 * m + c;
+        FMA_STEP(a);
     }
-    const float8 t = (a0 + a1) + (a2 + a3) + (a4 + a5) + (a6 + a7);
-    out[get_global_id(0)] = t.s0 + t.s1 + t.s2 + t.s3 + t.s4 + t.s5 + t.s6 + t.s7;
+    const float8 t = FMA_SUM(a);
+    STORE_SUM8(t);
 }
 
 /* fma_peak with 16 lanes per chain: 8 float16 chains on AVX-512 (one zmm
@@ -692,27 +701,20 @@ __kernel void fma_peak16(__global float *restrict out, const float m, const floa
 {
     const float s = (float)get_global_id(0) * 1e-7f;
 #if defined(__AVX512F__)
-    float16 a0 = s + 0.1f, a1 = s + 0.2f, a2 = s + 0.3f, a3 = s + 0.4f;
-    float16 a4 = s + 0.5f, a5 = s + 0.6f, a6 = s + 0.7f, a7 = s + 0.8f;
+    FMA_CHAINS(float16, a, 0.0f);
     for (int i = 0; i < iters; ++i) {
-        a0 = a0 * m + c; a1 = a1 * m + c; a2 = a2 * m + c; a3 = a3 * m + c;
-        a4 = a4 * m + c; a5 = a5 * m + c; a6 = a6 * m + c; a7 = a7 * m + c;
+        FMA_STEP(a);
     }
-    const float16 t16 = (a0 + a1) + (a2 + a3) + (a4 + a5) + (a6 + a7);
+    const float16 t16 = FMA_SUM(a);
     const float8 t = t16.lo + t16.hi;
 #else
-    float8 a0 = s + 0.1f, a1 = s + 0.2f, a2 = s + 0.3f, a3 = s + 0.4f;
-    float8 a4 = s + 0.5f, a5 = s + 0.6f, a6 = s + 0.7f, a7 = s + 0.8f;
-    float8 b0 = s + 0.15f, b1 = s + 0.25f, b2 = s + 0.35f, b3 = s + 0.45f;
-    float8 b4 = s + 0.55f, b5 = s + 0.65f, b6 = s + 0.75f, b7 = s + 0.85f;
+    FMA_CHAINS(float8, a, 0.0f);
+    FMA_CHAINS(float8, b, 0.05f);
     for (int i = 0; i < iters; ++i) {
-        a0 = a0 * m + c; a1 = a1 * m + c; a2 = a2 * m + c; a3 = a3 * m + c;
-        a4 = a4 * m + c; a5 = a5 * m + c; a6 = a6 * m + c; a7 = a7 * m + c;
-        b0 = b0 * m + c; b1 = b1 * m + c; b2 = b2 * m + c; b3 = b3 * m + c;
-        b4 = b4 * m + c; b5 = b5 * m + c; b6 = b6 * m + c; b7 = b7 * m + c;
+        FMA_STEP(a);
+        FMA_STEP(b);
     }
-    const float8 t = (a0 + a1) + (a2 + a3) + (a4 + a5) + (a6 + a7) +
-                     (b0 + b1) + (b2 + b3) + (b4 + b5) + (b6 + b7);
+    const float8 t = FMA_SUM(a) + FMA_SUM(b);
 #endif
-    out[get_global_id(0)] = t.s0 + t.s1 + t.s2 + t.s3 + t.s4 + t.s5 + t.s6 + t.s7;
+    STORE_SUM8(t);
 }

@@ -1483,8 +1483,7 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
 {
     const int16 in = (bx >= convert_float16(-u)) & (bx < convert_float16(W - 1 - u)) &
                      (by >= (float)(-v)) & (by < (float)(H - 1 - v));
-    if (!(as_ulong(convert_char8(in.lo)) == 0xFFFFFFFFFFFFFFFFUL &
-          as_ulong(convert_char8(in.hi)) == 0xFFFFFFFFFFFFFFFFUL))
+    if (!(ALL_LANES(in.lo) & ALL_LANES(in.hi)))
         return 0;
     int16 fx = __builtin_convertvector(bx, int16), fy = __builtin_convertvector(by, int16);
     fx -= (bx < __builtin_convertvector(fx, float16)) ? 1 : 0;        /* floor */
@@ -1493,8 +1492,7 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
     const int wxlo = x0.s0, wylo = min(y0.s0, y0.sf);
     const int16 wo = x0 - wxlo, wdy = y0 - wylo;
     const int16 ok = (as_uint16(wo) <= (uint16)(WSPAN)) & (as_uint16(wdy) <= (uint16)(1u));
-    if (!((as_ulong(convert_char8(ok.lo)) == 0xFFFFFFFFFFFFFFFFUL) &
-          (as_ulong(convert_char8(ok.hi)) == 0xFFFFFFFFFFFFFFFFUL) &
+    if (!(ALL_LANES(ok.lo) & ALL_LANES(ok.hi) &
           (wylo + 2 <= H - 1) & (wxlo + WROOM <= W)))
         return 0;
     const float16 wx = bx - __builtin_convertvector(fx, float16);

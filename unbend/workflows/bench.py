@@ -514,7 +514,7 @@ def kernel_ops_per_pixel(und) -> dict:
     else:
         closed += _brown_ops(nr, nt, inv.gain.kind, False)
     newton = und.refine * _newton_ops(len(fwd.radial), len(fwd.tangential), fwd.gain.kind)
-    if getattr(und, "newton_lattice", False):
+    if und.newton_lattice:
         # 16 lattice points per 64 pixels: the closed form and the steps there,
         # the correction (2); per pixel two picks, a lerp and an add per coordinate
         newton = (closed + newton + 2) * 16 / 64 + 2 * 5
@@ -525,7 +525,7 @@ def kernel_ops_per_pixel(und) -> dict:
     unpack = 3 * 4 * und.channels if und.dtype == np.uint8 else 4 * und.channels
     total = coords + sample + unpack + per_channel * und.channels
     return {"ops_per_px": int(total), "coordinates": coords,
-            "refine": int(und.refine), "newton_lattice": bool(getattr(und, "newton_lattice", False)),
+            "refine": int(und.refine), "newton_lattice": bool(und.newton_lattice),
             "sampling": int(sample + unpack + per_channel * und.channels),
             "method": "counted from undistort.cl's expressions (kernel_ops_per_pixel); "
                       "a lower bound"}

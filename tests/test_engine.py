@@ -17,6 +17,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import sys
 import threading
 
 import numpy as np
@@ -813,3 +814,55 @@ def test_written_out_newton_step_matches_the_generic_one(device, monkeypatch, le
         if lens != "plain":
             assert d == 0.0          # the same code path
         assert fast.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
+
+
+_PRIORITY_SCRIPT = r"""
+import json, os, sys, threading
+import numpy as np
+from unbend.host.context import lower_runtime_priority, select_device, _runtime_threads
+from unbend.host.engine import Undistorter
+from unbend.calib.calfile import Calibration
+from unbend.calib.model import BrownModel, Gain
+dev = select_device(sys.argv[1])
+fwd = BrownModel((47.3, 31.6), (4e-5,), (), Gain("none", {}))
+u = Undistorter(Calibration((96, 64), fwd), device=dev)
+img = (np.arange(96 * 64) % 251).astype(np.uint8).reshape(64, 96)
+before = u(img)
+main_nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+try:
+    lower_runtime_priority(dev, nice=20)
+    refused = False
+except ValueError:
+    refused = True
+n = lower_runtime_priority(dev)
+tids = sorted(_runtime_threads[dev.platform.int_ptr])
+print(json.dumps({
+    "changed": n, "cpu": bool(dev.type & 2), "pocl": "portable" in dev.platform.name.lower(),
+    "compute_units": int(dev.max_compute_units), "refused": refused,
+    "nice": [os.getpriority(os.PRIO_PROCESS, t) for t in tids],
+    "main_before": main_nice,
+    "main_after": os.getpriority(os.PRIO_PROCESS, threading.get_native_id()),
+    "same": bool(np.array_equal(u(img), before)), "again": lower_runtime_priority(dev)}))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread priorities: Linux")
+def test_lower_runtime_priority(device):
+    """In its own process (a lowered priority cannot be raised again): the OpenCL CPU runtime's
+    worker threads go to nice 19, the calling thread keeps its priority, kernels give the same
+    result, and a second call changes nothing more."""
+    import json
+    import subprocess
+
+    p = subprocess.run([sys.executable, "-c", _PRIORITY_SCRIPT, device], capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert r["refused"] and r["same"]
+    assert r["main_after"] == r["main_before"]
+    if not r["cpu"]:
+        assert r["changed"] == 0
+        return
+    if r["pocl"]:       # PoCL's pthread driver starts its workers when the device is listed
+        assert 1 <= r["changed"] <= r["compute_units"] + 2
+    assert r["nice"].count(19) == r["changed"] and r["again"] == r["changed"]

@@ -226,7 +226,8 @@ class FakeCapture:
 
 
 def fake_source(monkeypatch, cap):
-    monkeypatch.setattr(V, "open_source", lambda source, read_timeout=None: (cap, "url"))
+    monkeypatch.setattr(V, "open_source",
+                        lambda source, read_timeout=None, decode_threads=None: (cap, "url"))
 
 
 def test_stalled_stream_stops_with_message_and_playable_output(tmp_path, engine, monkeypatch,
@@ -275,3 +276,65 @@ def test_ctrl_c_drains_and_releases(clip, tmp_path, engine):
     assert rep.stopped == "interrupted" and rep.frames == 5 and rep.output_written
     assert len(read_frames(out)) == 5
     assert no_temps(tmp_path)
+
+
+# ---------------------------------------------------------------- scheduling
+def test_decode_threads_one_gives_the_same_frames(clip, tmp_path, engine, reference):
+    out = tmp_path / "dt1.mkv"
+    rep = correct_video(clip, CAL, out, codec="FFV1", undistorter=engine, decode_threads=1,
+                        baseline=True)
+    assert rep.stopped == "end" and rep.frames == N and rep.baseline["frames"] == N
+    for i, (g, r) in enumerate(zip(read_frames(out), reference)):
+        np.testing.assert_array_equal(g, r, err_msg=f"frame {i}")
+
+
+@pytest.mark.parametrize("bad", [0, -1, True, 1.5, "2"])
+def test_bad_decode_threads_is_refused(clip, engine, bad):
+    with pytest.raises(ValueError, match="decode_threads: expected a positive integer"):
+        correct_video(clip, CAL, None, undistorter=engine, decode_threads=bad)
+
+
+@pytest.mark.parametrize("bad", ["high", "", None])
+def test_bad_priority_is_refused(clip, engine, bad):
+    with pytest.raises(ValueError, match="priority: expected one of normal, low, auto"):
+        correct_video(clip, CAL, None, undistorter=engine, priority=bad)
+
+
+def test_auto_priority_keeps_a_live_source_at_normal(tmp_path, engine, monkeypatch):
+    """A camera or stream keeps the correction at normal priority under ``auto`` (other load
+    must not starve it into dropping frames); nothing is lowered in this process."""
+    fake_source(monkeypatch, FakeCapture([frame(i) for i in range(3)]))
+    rep = correct_video("rtsp://camera.invalid/stream", CAL, None, undistorter=engine,
+                        priority="auto")
+    assert rep.frames == 3 and rep.priority == "normal" and rep.priority_threads == 0
+
+
+def test_cli_priority_low_lowers_the_cpu_workers(clip, calfile, device, tmp_path):
+    """``unbend video --priority low`` in its own process (a lowered priority cannot be raised
+    again): on a CPU device the report names the worker threads it set to nice 19, and the
+    output is the same as at normal priority."""
+    import subprocess
+
+    from unbend.host.context import select_device
+
+    cpu = bool(select_device(device).type & 2)      # CL_DEVICE_TYPE_CPU
+    docs = {}
+    for prio in ("low", "normal"):
+        out = tmp_path / f"{prio}.mkv"
+        p = subprocess.run([sys.executable, "-m", "unbend.cli.main", "video", str(clip), "-c",
+                            calfile, "-o", str(out), "--codec", "FFV1", "--device", device,
+                            "--priority", prio, "--json"], capture_output=True, text=True,
+                           timeout=300)
+        assert p.returncode == 0, p.stderr
+        docs[prio] = json.loads(p.stdout)
+    assert docs["normal"]["priority"] == "normal" and docs["normal"]["priority_threads"] == 0
+    if cpu:
+        assert docs["low"]["priority"] == "low" and docs["low"]["priority_threads"] >= 1
+    for a, b in zip(read_frames(tmp_path / "low.mkv"), read_frames(tmp_path / "normal.mkv")):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_cli_bad_decode_threads_is_a_usage_error(clip, calfile, capsys):
+    with pytest.raises(SystemExit) as ei:
+        main(["video", str(clip), "-c", calfile, "--decode-threads", "0"])
+    assert ei.value.code == 2

@@ -61,6 +61,13 @@ def add_parser(sub, verb):
     p.add_argument("--read-timeout", type=_seconds, default=10.0, metavar="S",
                    help="seconds without a frame that count as a stalled source (default 10; 0: "
                         "wait forever)")
+    p.add_argument("--priority", default="auto", choices=("auto", "low", "normal"),
+                   help="CPU priority of the correction: low runs the OpenCL CPU workers at nice "
+                        "19, in the cycles decode and encode leave idle (Linux); auto: low for "
+                        "files, normal for cameras and streams (default %(default)s)")
+    p.add_argument("--decode-threads", type=_positive_int, default=None, metavar="N",
+                   help="FFmpeg decoding threads for files and URLs (default: OpenCV's, one per "
+                        "core; 1 saves CPU when the encoder sets the pace)")
     p.add_argument("--baseline", action="store_true",
                    help="first run the same clip without correction (decode + encode alone) and "
                         "report the wall-time ratio")
@@ -91,7 +98,8 @@ def run(args) -> int:
                                 border_value=args.border_value, refine=args.refine,
                                 device=args.device, max_frames=args.max_frames,
                                 read_timeout=args.read_timeout or None, baseline=args.baseline,
-                                progress=progress, rescale=args.rescale)
+                                progress=progress, rescale=args.rescale,
+                                priority=args.priority, decode_threads=args.decode_threads)
         except ValueError as e:   # an option the engine or the workflow rejects: usage
             if isinstance(e, UnbendError):
                 raise
@@ -123,6 +131,9 @@ def _print(rep, quiet: bool) -> None:
     dest = f"-> {rep.output}" if rep.output_written else "(no output)"
     print(f"{rep.frames} frames {rep.width}x{rep.height}, {rep.dropped} dropped, "
           f"{rep.seconds:.2f} s, {rep.fps:.1f} fps {dest}")
+    if rep.priority == "low":
+        print(f"  correction at low CPU priority ({rep.priority_threads} OpenCL worker threads "
+              f"at nice 19)")
     for name, s in rep.stages.items():
         if s["frames"]:
             print(f"  {name:8s} {s['total_s']:7.3f} s total, median {s['median_ms']:.2f} ms/frame")

@@ -36,6 +36,7 @@ __all__ = [
     "resolve",
     "describe_device",
     "shares_host_memory",
+    "lower_runtime_priority",
 ]
 
 INSTALL_HINT = (
@@ -45,6 +46,9 @@ INSTALL_HINT = (
 
 _lock = threading.RLock()
 _contexts: dict = {}   # device int_ptr -> Context
+#: platform int_ptr -> native ids of the threads that appeared while its devices were first
+#: listed (the runtime's workers: PoCL's pthread driver starts one per core there); Linux only
+_runtime_threads: dict = {}
 
 
 def import_cl():
@@ -68,13 +72,35 @@ def _platforms():
     return plats
 
 
-def _devices(platform):
-    """Devices of ``platform``; an empty list when it has none or cannot list them."""
-    cl = import_cl()
+def _task_ids():
+    """Native ids of this process' threads (Linux ``/proc``), or None elsewhere."""
     try:
-        return list(platform.get_devices())
-    except cl.Error:
-        return []
+        return {int(t) for t in os.listdir("/proc/self/task")}
+    except (OSError, ValueError):
+        return None
+
+
+def _devices(platform):
+    """Devices of ``platform``; an empty list when it has none or cannot list them.
+
+    The first listing of a platform initialises its devices; the threads that
+    appear meanwhile are remembered as the runtime's workers (see
+    :func:`lower_runtime_priority`)."""
+    cl = import_cl()
+    key = getattr(platform, "int_ptr", id(platform))
+    with _lock:
+        first = key not in _runtime_threads
+        before = _task_ids() if first else None
+        try:
+            return list(platform.get_devices())
+        except cl.Error:
+            return []
+        finally:
+            if first:
+                after = _task_ids()
+                _runtime_threads[key] = (
+                    frozenset(after - before) if before is not None and after is not None
+                    else frozenset())
 
 
 def _pick(items, spec: str, what: str, names):
@@ -275,3 +301,36 @@ def list_devices() -> list[dict]:
             row.update(describe_device(d))
             out.append(row)
     return out
+
+
+def lower_runtime_priority(device, nice: int = 19) -> int:
+    """Lower the CPU scheduling priority of the OpenCL runtime's worker threads
+    for ``device`` (a CPU device, e.g. PoCL's pthread driver) to ``nice``.
+
+    For pipelines whose pace is set by other threads, such as a video encoder:
+    the kernels then run in the cycles those threads leave idle instead of
+    preempting them.  Returns the number of worker threads at ``nice`` (or
+    lower priority still) afterwards: 0 for devices other than CPUs, off
+    Linux, or when this module did not see the platform initialise (a device
+    listed before unbend first listed it).  A priority is only ever lowered; an unprivileged process cannot raise it again, so it
+    holds for every later kernel on that platform in this process.
+    """
+    cl = import_cl()
+    dev = select_device(device)
+    if not dev.type & cl.device_type.CPU or not hasattr(os, "setpriority"):
+        return 0
+    nice = int(nice)
+    if not 0 <= nice <= 19:
+        raise ValueError(f"nice: expected 0 to 19, got {nice}")
+    with _lock:
+        tids = _runtime_threads.get(dev.platform.int_ptr, frozenset())
+    alive = _task_ids() or set()
+    changed = 0
+    for tid in sorted(tids & alive):
+        try:
+            if os.getpriority(os.PRIO_PROCESS, tid) < nice:
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+            changed += 1
+        except OSError:   # the thread ended meanwhile, or a policy forbids it
+            pass
+    return changed

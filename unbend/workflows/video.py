@@ -32,6 +32,14 @@ Robustness:
   releases it, renames it into place and raises :class:`VideoInterrupted`
   (a ``KeyboardInterrupt``) carrying the report.
 
+Scheduling: the encoder is usually the slowest stage and runs on one
+thread, so it sets the pace.  ``priority="low"`` lowers the OpenCL CPU
+runtime's worker threads to nice 19 (Linux; :func:`~unbend.host.context.
+lower_runtime_priority`), so the kernels run in the cycles decode and encode
+leave idle rather than preempting the encoder.  ``"auto"`` does that for file
+sources only: a live source keeps the correction at normal priority, so that
+other load on the machine cannot starve it into dropping frames.
+
 ``baseline=True`` first runs the same clip through the same pipeline without
 the correction (decode + encode alone, to a temporary output that is then
 deleted) and reports ``ratio`` = corrected wall time / baseline wall time, for
@@ -65,6 +73,7 @@ log = logging.getLogger(__name__)
 FILE_RETRIES = 3
 LIVE_RETRIES = 30
 DEFAULT_FPS = 30.0
+PRIORITIES = ("normal", "low", "auto")
 _END = object()
 
 
@@ -94,7 +103,9 @@ class VideoReport:
     ``"end"``, ``"max-frames"``, ``"stalled"``, ``"interrupted"`` or
     ``"error"`` (``message`` says more); ``baseline``: the same figures for
     decode + encode alone (``baseline=True``) and ``ratio`` = ``seconds /
-    baseline["seconds"]``.
+    baseline["seconds"]``; ``priority``: ``"low"`` when the correction ran
+    below decode and encode (with ``priority_threads`` the worker threads
+    lowered), else ``"normal"``.
     """
 
     source: str
@@ -117,6 +128,8 @@ class VideoReport:
     baseline: dict | None = None
     ratio: float | None = None
     device: str | None = None
+    priority: str = "normal"
+    priority_threads: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -132,12 +145,17 @@ def _source_kind(source) -> str:
     return "file"
 
 
-def open_source(source, read_timeout: float | None = 10.0):
+def open_source(source, read_timeout: float | None = 10.0, decode_threads: int | None = None):
     """``(cv2.VideoCapture, kind)`` for a file, camera index or URL.
 
+    ``decode_threads``: FFmpeg's decoding threads for files and URLs (``None``:
+    OpenCV's default, one per core; 1 saves the frame-threading overhead,
+    which is worth it when the encoder, not the decoder, sets the pace).
     Raises :class:`VideoError` when the file does not exist or nothing can
     open the source."""
     import cv2
+
+    threads = [] if decode_threads is None else [cv2.CAP_PROP_N_THREADS, int(decode_threads)]
 
     kind = _source_kind(source)
     s = str(source)
@@ -149,7 +167,7 @@ def open_source(source, read_timeout: float | None = 10.0):
         if read_timeout:
             ms = int(read_timeout * 1000)
             params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, ms, cv2.CAP_PROP_READ_TIMEOUT_MSEC, ms]
-        cap = cv2.VideoCapture(s, cv2.CAP_FFMPEG, params)
+        cap = cv2.VideoCapture(s, cv2.CAP_FFMPEG, params + threads)
         what = s
     else:
         p = Path(s)
@@ -159,7 +177,7 @@ def open_source(source, read_timeout: float | None = 10.0):
             raise VideoError(f"{s}: not a file")
         if not os.access(p, os.R_OK):
             raise VideoError(f"{s}: cannot read (permission denied)")
-        cap = cv2.VideoCapture(s)
+        cap = cv2.VideoCapture(s, cv2.CAP_FFMPEG, threads) if threads else cv2.VideoCapture(s)
         what = s
     if not cap.isOpened():
         cap.release()
@@ -586,7 +604,8 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
                   refine="auto", device=None, max_frames: int | None = None,
                   read_timeout: float | None = 10.0, queue_size: int = 4, baseline: bool = False,
                   progress: Callable | None = None, undistorter=None,
-                  rescale: bool = False) -> VideoReport:
+                  rescale: bool = False, priority: str = "normal",
+                  decode_threads: int | None = None) -> VideoReport:
     """Undistort a video (file, camera index or URL) into ``output`` (or
     only count, with ``output=None``).
 
@@ -601,6 +620,10 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
     ``rescale``: frames of another size than the calibration's, with its
     aspect ratio, are corrected with the calibration rescaled to them
     (:meth:`~unbend.calib.calfile.Calibration.rescaled`).
+    ``priority``: ``"normal"``, ``"low"`` or ``"auto"`` (module docstring;
+    lowering lasts for the rest of the process, for every kernel on that
+    OpenCL platform).  ``decode_threads``: see :func:`open_source` (the
+    baseline decodes the same way).
 
     Raises before any work: :class:`VideoError` (missing file, source that
     cannot be opened, frame size other than the calibration's),
@@ -618,6 +641,12 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
         raise ValueError(f"read_timeout: expected seconds >= 0, got {read_timeout!r}")
     if not isinstance(queue_size, int) or queue_size < 1:
         raise ValueError(f"queue_size: expected a positive integer, got {queue_size!r}")
+    if decode_threads is not None and (isinstance(decode_threads, bool)
+                                       or not isinstance(decode_threads, int)
+                                       or decode_threads < 1):
+        raise ValueError(f"decode_threads: expected a positive integer, got {decode_threads!r}")
+    if priority not in PRIORITIES:
+        raise ValueError(f"priority: expected one of {', '.join(PRIORITIES)}, got {priority!r}")
     kind = _source_kind(source)
     if baseline and kind != "file":
         raise ValueError("baseline: needs a file source (a live stream cannot be replayed)")
@@ -626,7 +655,7 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
         out_path = _check_output(output, source, kind)
         _fourcc(codec)
 
-    cap, kind = open_source(source, read_timeout)
+    cap, kind = open_source(source, read_timeout, decode_threads)
     st = None
     try:
         w, h, fps_in, n_frames = _probe(cap)
@@ -679,8 +708,15 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
                       queue_size=queue_size, retries=retries)
 
         if baseline:
-            rep.baseline = _baseline(source, read_timeout, out_path, codec, rep.fps_out,
-                                     (cw, ch), common)
+            rep.baseline = _baseline(source, read_timeout, decode_threads, out_path, codec,
+                                     rep.fps_out, (cw, ch), common)
+
+        if priority == "low" or (priority == "auto" and kind == "file"):
+            from ..host.context import lower_runtime_priority
+
+            rep.priority_threads = lower_runtime_priority(undistorter.device)
+            if rep.priority_threads:
+                rep.priority = "low"
 
         writer = tmp = None
         if out_path is not None:
@@ -740,10 +776,11 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
             cap.release()   # (a reader stuck in cap.read() keeps it: releasing under it crashes)
 
 
-def _baseline(source, read_timeout, out_path, codec, fps, size, common) -> dict:
+def _baseline(source, read_timeout, decode_threads, out_path, codec, fps, size,
+              common) -> dict:
     """Decode + encode alone through the same pipeline (a temporary output
     next to the real one, deleted afterwards)."""
-    cap, _ = open_source(source, read_timeout)
+    cap, _ = open_source(source, read_timeout, decode_threads)
     writer = tmp = st = None
     try:
         if out_path is not None:

@@ -19,8 +19,11 @@ Method
   cache).
 * Reported per variant: the ratio of each job (corrected / baseline, the
   issue's "adds no more than 10 %" figure), their median, IQR, min and max;
-  the medians of the baseline and corrected seconds; and the ratio of the
-  two medians.  Load averages before and after are recorded: this machine
+  the medians of the baseline and corrected seconds and CPU seconds (every
+  thread of the process); the ratio of the two medians; and the floor of
+  each job: ``max(corrected CPU seconds / cores, baseline seconds) /
+  baseline seconds``, the ratio if the corrected run's work were spread
+  perfectly over every core (computed, not measured: no schedule beats it).  Load averages before and after are recorded: this machine
   may be shared, and a job's ratio moves with the load on it.
 
     python bench/bench_video.py                     # -> bench/results/video.{json,md}
@@ -87,8 +90,14 @@ def run_job(clip: Path, cal: Path, out: Path, opts: list, device) -> dict:
         raise SystemExit(f"bench_video: {' '.join(cmd)} failed ({p.returncode}):\n{p.stderr}")
     rep = json.loads(p.stdout)
     out.unlink(missing_ok=True)
+    cores = os.cpu_count() or 1
+    # the floor: the corrected run's CPU work spread perfectly over every core, and never
+    # shorter than decode + encode alone
+    floor = max(rep["cpu_seconds"] / cores, rep["baseline"]["seconds"]) / rep["baseline"]["seconds"]
     return {"ratio": rep["ratio"], "seconds": rep["seconds"],
             "baseline_seconds": rep["baseline"]["seconds"], "frames": rep["frames"],
+            "cpu_seconds": rep["cpu_seconds"], "baseline_cpu_seconds": rep["baseline"]["cpu_seconds"],
+            "floor_ratio": floor,
             "priority": rep["priority"], "priority_threads": rep["priority_threads"],
             "stages_median_ms": {k: v["median_ms"] for k, v in rep["stages"].items()},
             "device": rep["device"]}
@@ -136,6 +145,9 @@ def main(argv=None) -> int:
         summary[n] = {"options": VARIANTS[n], "ratio": _quantiles([j["ratio"] for j in js]),
                       "seconds": sec, "baseline_seconds": base,
                       "ratio_of_medians": sec["median"] / base["median"],
+                      "cpu_seconds": _quantiles([j["cpu_seconds"] for j in js]),
+                      "baseline_cpu_seconds": _quantiles([j["baseline_cpu_seconds"] for j in js]),
+                      "floor_ratio": _quantiles([j["floor_ratio"] for j in js]),
                       "priority_threads": js[0]["priority_threads"]}
     res = {
         "date": time.strftime("%Y-%m-%d %H:%M"),
@@ -154,16 +166,22 @@ def main(argv=None) -> int:
     outp.parent.mkdir(parents=True, exist_ok=True)
     outp.write_text(json.dumps(res, indent=1) + "\n")
     lines = [f"# Video: correction vs decode + encode alone ({res['date']})", "",
+             "Ratio: corrected wall time / decode + encode alone, per job (one process); "
+             "seconds: medians; method: bench/bench_video.py.", "",
              f"{w}x{h} mp4v, {args.frames} frames, {args.rounds} rounds, device "
              f"{res['environment']['device']}; load average before {load0[0]:.2f}, after "
              f"{load1[0]:.2f}.", "",
-             "| variant | options | ratio median | IQR | min | max | baseline s (median) "
-             "| corrected s (median) |", "|---|---|---|---|---|---|---|---|"]
+             "| variant | options | ratio median | IQR | min | max | floor (median) "
+             "| baseline s | corrected s | baseline CPU s | corrected CPU s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for n, s in summary.items():
         q = s["ratio"]
-        lines.append(f"| {n} | `{' '.join(s['options'])}` | {q['median']:.3f} | {q['iqr']:.3f} | "
-                     f"{q['min']:.3f} | {q['max']:.3f} | {s['baseline_seconds']['median']:.2f} | "
-                     f"{s['seconds']['median']:.2f} |")
+        opts = f"`{' '.join(s['options'])}`" if s["options"] else "(none: --priority auto)"
+        lines.append(f"| {n} | {opts} | {q['median']:.3f} | {q['iqr']:.3f} | "
+                     f"{q['min']:.3f} | {q['max']:.3f} | {s['floor_ratio']['median']:.3f} | "
+                     f"{s['baseline_seconds']['median']:.2f} | {s['seconds']['median']:.2f} | "
+                     f"{s['baseline_cpu_seconds']['median']:.2f} | "
+                     f"{s['cpu_seconds']['median']:.2f} |")
     md = "\n".join(lines) + "\n"
     outp.with_suffix(".md").write_text(md)
     print(md)

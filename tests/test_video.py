@@ -135,6 +135,7 @@ def test_benchmark_mode_and_baseline(clip, tmp_path, calfile, device, capsys):
     assert doc["frames"] == N and doc["fps"] > 0
     assert doc["stages"]["encode"]["frames"] == 0 and doc["stages"]["correct"]["frames"] == N
     assert doc["baseline"]["frames"] == N and doc["ratio"] > 0   # no timing is asserted
+    assert doc["cpu_seconds"] > 0 and doc["baseline"]["cpu_seconds"] > 0
     assert list(tmp_path.iterdir()) == []
 
 

@@ -97,6 +97,8 @@ class VideoReport:
     ``frames``: frames corrected (and written, with an output); ``dropped``:
     frames lost (decode failures mid-stream, frames of the wrong size);
     ``seconds``: wall time of the pipeline (first read to last write);
+    ``cpu_seconds``: CPU time of this process over the same span (every
+    thread: decoder, OpenCL workers, encoder);
     ``fps``: ``frames / seconds``; ``stages``: per stage (``decode``,
     ``correct``, ``encode``) ``{"total_s", "median_ms", "frames"}`` -- the
     median over frames of each frame's time in that stage; ``stopped``:
@@ -120,6 +122,7 @@ class VideoReport:
     frames: int = 0
     dropped: int = 0
     seconds: float = 0.0
+    cpu_seconds: float = 0.0
     fps: float = 0.0
     stages: dict = field(default_factory=dict)
     stopped: str = "end"
@@ -411,6 +414,7 @@ class _Stats:
         self.reader_error = None
         self.writer_error = None
         self.seconds = 0.0
+        self.cpu_seconds = 0.0
         self.interrupted = False
         self.reader_stuck = False
 
@@ -522,6 +526,7 @@ def _run(cap, engine, writer, *, shape, correct: bool, max_frames, read_timeout,
             stop.set()
 
     t_start = time.perf_counter()
+    c_start = time.process_time()
     rt = threading.Thread(target=reader, name="unbend-video-read", daemon=True)
     wt = threading.Thread(target=writer_loop, name="unbend-video-write", daemon=True)
     rt.start()
@@ -588,6 +593,7 @@ def _run(cap, engine, writer, *, shape, correct: bool, max_frames, read_timeout,
         _put(q_out, _END, wt.is_alive)
         wt.join()                  # drains what was corrected; then the caller releases
         st.seconds = time.perf_counter() - t_start
+        st.cpu_seconds = time.process_time() - c_start
         rt.join(timeout=0.2 if st.stopped == "stalled" else 2.0)
         if rt.is_alive():          # blocked inside cap.read() (a stalled live source)
             st.reader_stuck = True
@@ -742,6 +748,7 @@ def correct_video(source, calibration, output=None, *, codec: str = "mp4v", fps:
         rep.frames = st.written
         rep.dropped = st.dropped
         rep.seconds = st.seconds
+        rep.cpu_seconds = st.cpu_seconds
         rep.fps = st.written / st.seconds if st.seconds > 0 else 0.0
         rep.stages = st.stages()
         rep.stopped = st.stopped
@@ -794,6 +801,6 @@ def _baseline(source, read_timeout, decode_threads, out_path, codec, fps, size,
             cap.release()
     if st.interrupted:
         raise KeyboardInterrupt
-    return {"seconds": st.seconds, "frames": st.written,
+    return {"seconds": st.seconds, "cpu_seconds": st.cpu_seconds, "frames": st.written,
             "fps": st.written / st.seconds if st.seconds > 0 else 0.0,
             "stages": st.stages(), "stopped": st.stopped}

@@ -130,7 +130,7 @@ def _print(rep, quiet: bool) -> None:
         return
     dest = f"-> {rep.output}" if rep.output_written else "(no output)"
     print(f"{rep.frames} frames {rep.width}x{rep.height}, {rep.dropped} dropped, "
-          f"{rep.seconds:.2f} s, {rep.fps:.1f} fps {dest}")
+          f"{rep.seconds:.2f} s ({rep.cpu_seconds:.2f} CPU-s), {rep.fps:.1f} fps {dest}")
     if rep.priority == "low":
         print(f"  correction at low CPU priority ({rep.priority_threads} OpenCL worker threads "
               f"at nice 19)")
@@ -139,7 +139,8 @@ def _print(rep, quiet: bool) -> None:
             print(f"  {name:8s} {s['total_s']:7.3f} s total, median {s['median_ms']:.2f} ms/frame")
     if rep.baseline:
         b = rep.baseline
-        line = f"  baseline (decode+encode alone): {b['seconds']:.2f} s, {b['fps']:.1f} fps"
+        line = (f"  baseline (decode+encode alone): {b['seconds']:.2f} s "
+                f"({b['cpu_seconds']:.2f} CPU-s), {b['fps']:.1f} fps")
         if rep.ratio:
             line += f"; with correction / without = {rep.ratio:.3f}"
         print(line)

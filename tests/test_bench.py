@@ -244,3 +244,29 @@ def test_bench_cli_rejects_bad_options(capsys):
     assert main(["bench", "--sizes", "12", "-q"]) == 2
     assert "size" in capsys.readouterr().err
     assert main(["bench", "--cases", "cmyk8", "-q"]) == 2
+
+
+def test_video_bench_runs_and_reports_every_figure(tmp_path, device):
+    """bench/bench_video.py on a tiny clip, one round: the JSON and the table carry each job's
+    ratio, CPU seconds and floor (no timing is asserted; the floor is >= 1 by definition)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "bench_video.py"
+    spec = importlib.util.spec_from_file_location("bench_video", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "v.json"
+    assert mod.main(["--size", "96x64", "--frames", "12", "--rounds", "1", "--variants",
+                     "normal,default", "--device", device, "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert set(doc["variants"]) == {"normal", "default"} and doc["clip"]["frames"] == 12
+    for name, v in doc["variants"].items():
+        (job,) = doc["jobs"][name]
+        assert job["frames"] == 12 and job["ratio"] > 0 and job["cpu_seconds"] > 0
+        assert job["floor_ratio"] >= 1.0
+        assert v["ratio"]["median"] == job["ratio"] and v["floor_ratio"]["median"] >= 1.0
+    assert doc["jobs"]["normal"][0]["priority"] == "normal"
+    md = out.with_suffix(".md").read_text()
+    assert "| normal |" in md and "| default |" in md and "floor" in md
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["v.json", "v.md"]

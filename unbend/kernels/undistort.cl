@@ -1470,10 +1470,6 @@ typedef float w32pix __attribute__((vector_size(128)));
 #endif
 typedef struct __attribute__((packed)) { w32pix v; } w32pix_u;
 typedef struct __attribute__((packed)) { XCAT2(PIXNAME, 16) v; } v16pix_u;
-#define LO16(x) __builtin_shufflevector(x, x, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15)
-#define HI16(x) __builtin_shufflevector(x, x, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31)
-#define CAT16(a, b) __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, \
-                                            16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, 29, 30, 31)
 
 /* Returns 1 where it sampled and stored the 16 pixels from column ub of row
  * v (at offsets bx, by), 0 where sample_store must. */
@@ -1546,16 +1542,19 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
     }
 #elif CHANNELS == 3
     /* uint8 RGB: 64 bytes of each row widened to 64 16-bit values (two
-     * zmm); per channel one vpermi2w per row gives tap a (lanes 0-15) and
-     * tap b (16-31) of the 16 lanes.  Eq 2-2 per channel, the results packed
+     * zmm); per channel one vpermi2w per row gives tap a and tap b of each
+     * of the 16 lanes (the two halves of its 32 bits).  Eq 2-2 per channel, the results packed
      * as R | G << 8 | B << 16 per lane and squeezed to 48 bytes by one byte
      * shuffle (32- and 16-byte stores). */
     typedef uchar w64uc __attribute__((vector_size(64)));
     typedef struct __attribute__((packed)) { w64uc v; } w64uc_u;
     const int16 w3 = 3 * wo;
-    const w32s i0 = __builtin_convertvector(CAT16(w3, w3 + 3), w32s);
+    /* word 2k: tap a of lane k, word 2k + 1: its tap b, so each 32-bit lane
+     * holds its own pair and splits by a mask and a shift (two ALU ops, not
+     * the two widening shuffles and the extract of a tap-a | tap-b layout) */
+    const w32s i0 = (w32s)(w3 | ((w3 + 3) << 16));
     const w32s i1 = i0 + (short)1, i2 = i0 + (short)2;
-    const w32s dn = __builtin_convertvector(CAT16(down, down), w32s);
+    const w32s dn = (w32s)down;
 #define ROW3(n, p) const w64uc rb##n = ((__global const w64uc_u *)(p))->v;                        \
     const w32s lo##n = __builtin_convertvector(__builtin_shufflevector(rb##n, rb##n,             \
         0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23,     \
@@ -1570,11 +1569,11 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
         const w32s r0 = __builtin_ia32_vpermi2varhi512(lo0, i##c, hi0);                           \
         const w32s r1 = __builtin_ia32_vpermi2varhi512(lo1, i##c, hi1);                           \
         const w32s r2 = __builtin_ia32_vpermi2varhi512(lo2, i##c, hi2);                           \
-        const w32s top = r0 ^ ((r0 ^ r1) & dn), bot = r1 ^ ((r1 ^ r2) & dn);                      \
-        const float16 a0 = __builtin_convertvector(LO16(top), float16);                           \
-        const float16 b0 = __builtin_convertvector(HI16(top), float16);                           \
-        const float16 a1 = __builtin_convertvector(LO16(bot), float16);                           \
-        const float16 b1 = __builtin_convertvector(HI16(bot), float16);                           \
+        const uint16 top = as_uint16(r0 ^ ((r0 ^ r1) & dn)), bot = as_uint16(r1 ^ ((r1 ^ r2) & dn)); \
+        const float16 a0 = __builtin_convertvector(as_int16(top & 0xFFFFu), float16);             \
+        const float16 b0 = __builtin_convertvector(as_int16(top >> 16), float16);                 \
+        const float16 a1 = __builtin_convertvector(as_int16(bot & 0xFFFFu), float16);             \
+        const float16 b1 = __builtin_convertvector(as_int16(bot >> 16), float16);                 \
         const float16 tp = a0 + wx * (b0 - a0), bt = a1 + wx * (b1 - a1);                          \
         o##c = __builtin_convertvector(tp + wy * (bt - tp) + 0.5f, uint16);  /* IN_RANGE_ROUND */ \
     }
@@ -1607,8 +1606,9 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
     const float16 t00 = select(a0, a1, down), t10 = select(b0, b1, down);
     const float16 t01 = select(a1, a2, down), t11 = select(b1, b2, down);
 #else
-    /* the row widened to 32 16-bit values; idx: tap a of lanes 0-15, then b */
-    const w32s idx = __builtin_convertvector(CAT16(wo, wo + 1), w32s);
+    /* the row widened to 32 16-bit values; idx: word 2k tap a of lane k, word
+     * 2k + 1 its tap b (each 32-bit lane splits by a mask and a shift, as RGB) */
+    const w32s idx = (w32s)(wo | ((wo + 1) << 16));
 #if DTYPE == 0
 #define ROWW(p) __builtin_convertvector(((__global const w32pix_u *)(p))->v, w32s)
 #else
@@ -1618,13 +1618,13 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
     const w32us r1 = (w32us)__builtin_ia32_permvarhi512(ROWW(row + W), idx);
     const w32us r2 = (w32us)__builtin_ia32_permvarhi512(ROWW(row + 2 * W), idx);
 #undef ROWW
-    const w32s dn = __builtin_convertvector(CAT16(down, down), w32s);
-    const w32us top = (w32us)((w32s)r0 ^ (((w32s)r0 ^ (w32s)r1) & dn));   /* down ? r1 : r0 */
-    const w32us bot = (w32us)((w32s)r1 ^ (((w32s)r1 ^ (w32s)r2) & dn));
-    const float16 t00 = __builtin_convertvector(LO16(top), float16);
-    const float16 t10 = __builtin_convertvector(HI16(top), float16);
-    const float16 t01 = __builtin_convertvector(LO16(bot), float16);
-    const float16 t11 = __builtin_convertvector(HI16(bot), float16);
+    const w32s dn = (w32s)down;
+    const uint16 top = as_uint16((w32s)r0 ^ (((w32s)r0 ^ (w32s)r1) & dn));   /* down ? r1 : r0 */
+    const uint16 bot = as_uint16((w32s)r1 ^ (((w32s)r1 ^ (w32s)r2) & dn));
+    const float16 t00 = __builtin_convertvector(as_int16(top & 0xFFFFu), float16);
+    const float16 t10 = __builtin_convertvector(as_int16(top >> 16), float16);
+    const float16 t01 = __builtin_convertvector(as_int16(bot & 0xFFFFu), float16);
+    const float16 t11 = __builtin_convertvector(as_int16(bot >> 16), float16);
 #endif
 #if CHANNELS == 1
     const float16 tp = t00 + wx * (t10 - t00);
@@ -1639,9 +1639,6 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
 #endif /* CHANNELS == 1 */
     return 1;
 }
-#undef LO16
-#undef HI16
-#undef CAT16
 #endif
 
 /* ---------------------------------------------------------------- kernels */

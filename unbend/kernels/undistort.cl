@@ -1419,13 +1419,17 @@ INLINE void sample_store(__global const pix_t *restrict src, __global pix_t *res
  * three rows are sampled in one pass on zmm registers: the floor, weights,
  * Eq 2-2 and the conversion on 16 lanes at once, and the 64 taps from three
  * row loads and three permutes (uint8 / uint16: vpermw on the row widened to
- * 32 16-bit values, a: lanes 0-15, b: 16-31; float32: two vpermi2ps per row).
+ * 32 16-bit values, a and b of each lane in its 32 bits; float32: two
+ * vpermi2ps per row).
  * The same float operations per value as sample_store, so the same output
  * (tests/test_engine.py builds -DNO_WIDE_SAMPLER); the rest (edges, lanes
  * whose taps spread wider) goes through sample_store, 8 lanes at a time. */
-#if CW == 16 && defined(__AVX512BW__) && defined(__has_builtin) && \
+#if CW == 16 && defined(__AVX512BW__) && defined(__AVX512DQ__) && defined(__has_builtin) && \
     defined(__ENDIAN_LITTLE__) && !defined(NO_WIDE_SAMPLER)
-#if CHANNELS == 1 && DTYPE == 2
+#if !__has_builtin(__builtin_ia32_cvtd2mask512) || !__has_builtin(__builtin_ia32_rndscaleps_mask) \
+    || !__has_builtin(__builtin_ia32_pshufb512) || !__has_builtin(__builtin_ia32_permvarsi512)
+/* (every clang that has the permutes below has these; the sampler uses them all) */
+#elif CHANNELS == 1 && DTYPE == 2
 #if __has_builtin(__builtin_ia32_vpermi2varps512)
 #define WIDE_SAMPLER 1
 #endif
@@ -1471,6 +1475,17 @@ typedef float w32pix __attribute__((vector_size(128)));
 typedef struct __attribute__((packed)) { w32pix v; } w32pix_u;
 typedef struct __attribute__((packed)) { XCAT2(PIXNAME, 16) v; } v16pix_u;
 
+/* all 16 lanes of a comparison set: one vptestmd to a mask register (the
+ * comparison's own mask, once LLVM folds it) rather than a narrowing and a
+ * 64-bit test of each half */
+typedef int w16i __attribute__((vector_size(64)));
+typedef float w16f __attribute__((vector_size(64)));
+#ifdef NO_ALL16
+#define ALL16(m) (ALL_LANES((m).lo) & ALL_LANES((m).hi))
+#else
+#define ALL16(m) (__builtin_ia32_cvtd2mask512((w16i)(m)) == (unsigned short)0xFFFF)
+#endif
+
 /* Returns 1 where it sampled and stored the 16 pixels from column ub of row
  * v (at offsets bx, by), 0 where sample_store must. */
 INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict dst,
@@ -1479,20 +1494,28 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
 {
     const int16 in = (bx >= convert_float16(-u)) & (bx < convert_float16(W - 1 - u)) &
                      (by >= (float)(-v)) & (by < (float)(H - 1 - v));
-    if (!(ALL_LANES(in.lo) & ALL_LANES(in.hi)))
+    if (!ALL16(in))
         return 0;
+#ifndef NO_VFLOOR
+    /* floor by vrndscaleps (OpenCL's floor() measured 10-13 % slower than the
+     * compare-and-subtract of -DNO_VFLOOR, this 1-6 % faster); the weights
+     * below reuse it */
+    const float16 flx = __builtin_ia32_rndscaleps_mask((w16f)bx, 1, (w16f)bx, (unsigned short)0xFFFF, 4);
+    const float16 fly = __builtin_ia32_rndscaleps_mask((w16f)by, 1, (w16f)by, (unsigned short)0xFFFF, 4);
+    const int16 fx = __builtin_convertvector(flx, int16), fy = __builtin_convertvector(fly, int16);
+#else
     int16 fx = __builtin_convertvector(bx, int16), fy = __builtin_convertvector(by, int16);
     fx -= (bx < __builtin_convertvector(fx, float16)) ? 1 : 0;        /* floor */
     fy -= (by < __builtin_convertvector(fy, float16)) ? 1 : 0;
+    const float16 flx = __builtin_convertvector(fx, float16), fly = __builtin_convertvector(fy, float16);
+#endif
     const int16 x0 = u + fx, y0 = v + fy;
     const int wxlo = x0.s0, wylo = min(y0.s0, y0.sf);
     const int16 wo = x0 - wxlo, wdy = y0 - wylo;
     const int16 ok = (as_uint16(wo) <= (uint16)(WSPAN)) & (as_uint16(wdy) <= (uint16)(1u));
-    if (!(ALL_LANES(ok.lo) & ALL_LANES(ok.hi) &
-          (wylo + 2 <= H - 1) & (wxlo + WROOM <= W)))
+    if (!(ALL16(ok) & (wylo + 2 <= H - 1) & (wxlo + WROOM <= W)))
         return 0;
-    const float16 wx = bx - __builtin_convertvector(fx, float16);
-    const float16 wy = by - __builtin_convertvector(fy, float16);
+    const float16 wx = bx - flx, wy = by - fly;
     __global const pix_t *row = src + (wylo * W + wxlo) * CHANNELS;
     const int16 down = wdy != 0;                     /* the lane's top row is wylo + 1 */
 #ifndef NO_PREFETCH
@@ -1580,11 +1603,28 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
     CH3(0) CH3(1) CH3(2)
 #undef CH3
     const uint16 packed = o0 | (o1 << 8) | (o2 << 16);
+#ifndef NO_RGB_PACK2
+    /* to 48 bytes in two shuffles: within each 16-byte lane the four pixels'
+     * 12 bytes to its front (vpshufb), then the four 12-byte runs together
+     * as dwords (vpermd) -- measured 5-10 % off rgb8 at 1080p against the one
+     * cross-lane byte shuffle, which AVX-512BW without VBMI lowers to about
+     * a dozen extracts, shuffles and blends */
+    typedef char w64c __attribute__((vector_size(64)));
+    const w64c inlane = {0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, 3, 7, 11, 15,
+                         0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, 3, 7, 11, 15,
+                         0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, 3, 7, 11, 15,
+                         0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, 3, 7, 11, 15};
+    const w16i runs = {0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, 3, 7, 11, 15};
+    w64c front = __builtin_ia32_pshufb512((w64c)packed, inlane);
+    __asm__("" : "+v"(front));    /* keeps LLVM from merging the two shuffles back */
+    const w64uc o48 = (w64uc)__builtin_ia32_permvarsi512((w16i)front, runs);
+#else
     const w64uc pb = (w64uc)packed;
     const w64uc o48 = __builtin_shufflevector(pb, pb,
         0, 1, 2, 4, 5, 6, 8, 9, 10, 12, 13, 14, 16, 17, 18, 20, 21, 22, 24, 25, 26, 28, 29, 30,
         32, 33, 34, 36, 37, 38, 40, 41, 42, 44, 45, 46, 48, 49, 50, 52, 53, 54, 56, 57, 58, 60, 61, 62,
         -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1);
+#endif
     typedef uchar w32uc __attribute__((vector_size(32)));
     typedef struct __attribute__((packed)) { w32uc v; } w32uc_u;
     typedef uchar w16uc __attribute__((vector_size(16)));

@@ -312,25 +312,25 @@ def lower_runtime_priority(device, nice: int = 19) -> int:
     preempting them.  Returns the number of worker threads at ``nice`` (or
     lower priority still) afterwards: 0 for devices other than CPUs, off
     Linux, or when this module did not see the platform initialise (a device
-    listed before unbend first listed it).  A priority is only ever lowered; an unprivileged process cannot raise it again, so it
-    holds for every later kernel on that platform in this process.
+    listed before unbend first listed it).  A priority is only ever lowered;
+    an unprivileged process cannot raise it again, so it holds for every
+    later kernel on that platform in this process.
     """
+    if isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19:
+        raise ValueError(f"nice: expected an integer from 0 to 19, got {nice!r}")
     cl = import_cl()
     dev = select_device(device)
     if not dev.type & cl.device_type.CPU or not hasattr(os, "setpriority"):
         return 0
-    nice = int(nice)
-    if not 0 <= nice <= 19:
-        raise ValueError(f"nice: expected 0 to 19, got {nice}")
     with _lock:
         tids = _runtime_threads.get(dev.platform.int_ptr, frozenset())
     alive = _task_ids() or set()
-    changed = 0
+    lowered = 0
     for tid in sorted(tids & alive):
         try:
             if os.getpriority(os.PRIO_PROCESS, tid) < nice:
                 os.setpriority(os.PRIO_PROCESS, tid, nice)
-            changed += 1
+            lowered += 1
         except OSError:   # the thread ended meanwhile, or a policy forbids it
             pass
-    return changed
+    return lowered

@@ -45,13 +45,8 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-
-
-def _quantiles(v: list) -> dict:
-    a = np.asarray(v, float)
-    q25, q50, q75 = np.percentile(a, [25, 50, 75])
-    return {"median": float(q50), "q25": float(q25), "q75": float(q75), "iqr": float(q75 - q25),
-            "min": float(a.min()), "max": float(a.max())}
+sys.path.insert(0, str(HERE))
+from _stats import quantiles as _quantiles  # noqa: E402
 
 
 def make_inputs(root: Path, n: int, size: tuple) -> tuple:

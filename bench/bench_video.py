@@ -23,8 +23,9 @@ Method
   thread of the process); the ratio of the two medians; and the floor of
   each job: ``max(corrected CPU seconds / cores, baseline seconds) /
   baseline seconds``, the ratio if the corrected run's work were spread
-  perfectly over every core (computed, not measured: no schedule beats it).  Load averages before and after are recorded: this machine
-  may be shared, and a job's ratio moves with the load on it.
+  perfectly over every core (computed, not measured: no schedule beats it).
+  Load averages before and after are recorded: this machine may be shared,
+  and a job's ratio moves with the load on it.
 
     python bench/bench_video.py                     # -> bench/results/video.{json,md}
     python bench/bench_video.py --rounds 3 --out /tmp/v.json
@@ -44,6 +45,8 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from _stats import quantiles as _quantiles  # noqa: E402
 
 #: variant name -> extra ``unbend video`` options
 VARIANTS = {
@@ -52,13 +55,6 @@ VARIANTS = {
     "normal+dt1": ["--priority", "normal", "--decode-threads", "1"],
     "default+dt1": ["--decode-threads", "1"],
 }
-
-
-def _quantiles(v) -> dict:
-    a = np.asarray(v, float)
-    q25, q50, q75 = np.percentile(a, [25, 50, 75])
-    return {"median": float(q50), "q25": float(q25), "q75": float(q75), "iqr": float(q75 - q25),
-            "min": float(a.min()), "max": float(a.max())}
 
 
 def make_clip(root: Path, size: tuple, frames: int) -> tuple:
@@ -113,7 +109,14 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default=None)
     ap.add_argument("--out", default=str(HERE / "results" / "video.json"))
     args = ap.parse_args(argv)
-    w, h = (int(t) for t in args.size.lower().split("x"))
+    try:
+        w, h = (int(t) for t in args.size.lower().split("x"))
+        if w < 16 or h < 16:
+            raise ValueError
+    except ValueError:
+        ap.error(f"--size: expected WxH, each at least 16, got {args.size!r}")
+    if args.rounds < 1 or args.frames < 2:
+        ap.error("--rounds must be at least 1 and --frames at least 2")
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
     bad = [v for v in names if v not in VARIANTS]
     if bad:

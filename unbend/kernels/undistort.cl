@@ -1475,7 +1475,7 @@ typedef float w32pix __attribute__((vector_size(128)));
 typedef struct __attribute__((packed)) { w32pix v; } w32pix_u;
 typedef struct __attribute__((packed)) { XCAT2(PIXNAME, 16) v; } v16pix_u;
 
-/* all 16 lanes of a comparison set: one vptestmd to a mask register (the
+/* all 16 lanes of a comparison set: one vpmovd2m to a mask register (the
  * comparison's own mask, once LLVM folds it) rather than a narrowing and a
  * 64-bit test of each half */
 typedef int w16i __attribute__((vector_size(64)));
@@ -1485,6 +1485,9 @@ typedef float w16f __attribute__((vector_size(64)));
 #else
 #define ALL16(m) (__builtin_ia32_cvtd2mask512((w16i)(m)) == (unsigned short)0xFFFF)
 #endif
+/* the taps of a lane from its 32 bits (a: low 16, b: high 16), as floats */
+#define TAP_A(t) __builtin_convertvector(as_int16((t) & 0xFFFFu), float16)
+#define TAP_B(t) __builtin_convertvector(as_int16((t) >> 16), float16)
 
 /* Returns 1 where it sampled and stored the 16 pixels from column ub of row
  * v (at offsets bx, by), 0 where sample_store must. */
@@ -1566,9 +1569,9 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
 #elif CHANNELS == 3
     /* uint8 RGB: 64 bytes of each row widened to 64 16-bit values (two
      * zmm); per channel one vpermi2w per row gives tap a and tap b of each
-     * of the 16 lanes (the two halves of its 32 bits).  Eq 2-2 per channel, the results packed
-     * as R | G << 8 | B << 16 per lane and squeezed to 48 bytes by one byte
-     * shuffle (32- and 16-byte stores). */
+     * of the 16 lanes (the two halves of its 32 bits).  Eq 2-2 per channel,
+     * the results packed as R | G << 8 | B << 16 per lane and squeezed to 48
+     * bytes by two shuffles (32- and 16-byte stores). */
     typedef uchar w64uc __attribute__((vector_size(64)));
     typedef struct __attribute__((packed)) { w64uc v; } w64uc_u;
     const int16 w3 = 3 * wo;
@@ -1593,10 +1596,7 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
         const w32s r1 = __builtin_ia32_vpermi2varhi512(lo1, i##c, hi1);                           \
         const w32s r2 = __builtin_ia32_vpermi2varhi512(lo2, i##c, hi2);                           \
         const uint16 top = as_uint16(r0 ^ ((r0 ^ r1) & dn)), bot = as_uint16(r1 ^ ((r1 ^ r2) & dn)); \
-        const float16 a0 = __builtin_convertvector(as_int16(top & 0xFFFFu), float16);             \
-        const float16 b0 = __builtin_convertvector(as_int16(top >> 16), float16);                 \
-        const float16 a1 = __builtin_convertvector(as_int16(bot & 0xFFFFu), float16);             \
-        const float16 b1 = __builtin_convertvector(as_int16(bot >> 16), float16);                 \
+        const float16 a0 = TAP_A(top), b0 = TAP_B(top), a1 = TAP_A(bot), b1 = TAP_B(bot);         \
         const float16 tp = a0 + wx * (b0 - a0), bt = a1 + wx * (b1 - a1);                          \
         o##c = __builtin_convertvector(tp + wy * (bt - tp) + 0.5f, uint16);  /* IN_RANGE_ROUND */ \
     }
@@ -1661,10 +1661,7 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
     const w32s dn = (w32s)down;
     const uint16 top = as_uint16((w32s)r0 ^ (((w32s)r0 ^ (w32s)r1) & dn));   /* down ? r1 : r0 */
     const uint16 bot = as_uint16((w32s)r1 ^ (((w32s)r1 ^ (w32s)r2) & dn));
-    const float16 t00 = __builtin_convertvector(as_int16(top & 0xFFFFu), float16);
-    const float16 t10 = __builtin_convertvector(as_int16(top >> 16), float16);
-    const float16 t01 = __builtin_convertvector(as_int16(bot & 0xFFFFu), float16);
-    const float16 t11 = __builtin_convertvector(as_int16(bot >> 16), float16);
+    const float16 t00 = TAP_A(top), t10 = TAP_B(top), t01 = TAP_A(bot), t11 = TAP_B(bot);
 #endif
 #if CHANNELS == 1
     const float16 tp = t00 + wx * (t10 - t00);
@@ -1679,6 +1676,8 @@ INLINE int sample16(__global const pix_t *restrict src, __global pix_t *restrict
 #endif /* CHANNELS == 1 */
     return 1;
 }
+#undef TAP_A
+#undef TAP_B
 #endif
 
 /* ---------------------------------------------------------------- kernels */

@@ -332,3 +332,45 @@ def test_save_lines_bad_input(tmp_path):
     with pytest.raises(CalibrationError, match="nodir"):
         D.save_lines(tmp_path / "nodir" / "x.json", [np.zeros((3, 2))])
     assert not p.exists()
+
+
+@pytest.fixture(scope="module")
+def small_square_renders():
+    """Fronto-parallel 8x6 boards of 11 and 13 px squares (a wide lens' far corners, a
+    small board), no optical blur, noise 1 grey level."""
+    rng = np.random.default_rng(23)
+    ident = lambda x, y: (x, y)  # noqa: E731
+    return [S.render_chessboard_view(ident, (320, 240), (8, 6), square=sq, rng=rng) for sq in (11.0, 13.0)]
+
+
+def test_refine_blur_follows_the_square_size(small_square_renders):
+    # the pre-blur scales with the window (0.3 x the half window, at most 1.5 px): on small
+    # squares a fixed 1.5 px blur mixes the neighbouring edges into the X-junction
+    assert D.subpix_blur_sigma(2) == pytest.approx(0.6)
+    assert D.subpix_blur_sigma(3) == pytest.approx(0.9)
+    assert D.subpix_blur_sigma(5) == D.subpix_blur_sigma(10) == D.SUBPIX_BLUR_SIGMA == 1.5
+    for img, truth in small_square_renders:
+        c = D.detect_chessboard(img, (8, 6), method="sb")
+        assert c is not None
+        auto = corner_rms(D.refine_corners(img, c, (8, 6)), truth)
+        fixed = corner_rms(D.refine_corners(img, c, (8, 6), blur_sigma=1.5), truth)
+        print(f"small squares: corner RMS {auto:.4f} px (blur in proportion), {fixed:.4f} px (1.5 px)")
+        assert auto < 0.05  # measured 0.021 and 0.013 px (1.5 px: 0.17 and 0.021 px)
+        assert auto < 0.7 * fixed
+
+
+def test_refine_window_follows_each_corners_squares():
+    # a board tilted 45-60 degrees has small squares on one side and large ones on the other:
+    # each corner's window is sized by its own neighbours, not by the board's smallest square
+    rng = np.random.default_rng(24)
+    views = S.random_views(2, (W, H), (9, 6), rng, forward=forward, min_tilt_deg=45.0, max_tilt_deg=60.0)
+    for v in views:
+        img, truth = S.render_chessboard_view(forward, (W, H), (9, 6), homography=v, rng=rng, blur=0.5)
+        c = D.detect_chessboard(img, (9, 6), method="sb")
+        assert c is not None
+        halves = D._subpix_half_windows(c, (9, 6))
+        assert halves.shape == (54,) and halves.min() >= 2 and halves.max() <= 10
+        assert halves.max() > halves.min()
+        err = corner_rms(D.refine_corners(img, c, (9, 6)), truth)
+        print(f"45-60 degree view: windows {halves.min()}..{halves.max()}, corner RMS {err:.4f} px")
+        assert err < 0.07  # measured 0.045 and 0.044 px

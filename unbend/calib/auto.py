@@ -1,8 +1,9 @@
 """``--model auto``: the model chosen by cross-validation over the user's own images.
 
 Candidates (:data:`CANDIDATES`, smallest first; only kinds the OpenCL engine
-can run, :data:`ENGINE_FAMILIES`; the fisheye candidates carry no angular
-gain): each is a model name and a gain kind.
+can run, :data:`ENGINE_FAMILIES`): each is a model name and a gain kind.  Each
+family has one candidate with the thesis' conic angular gain (Eq 6-4), placed
+after the model it extends so that it starts from that model's fit.
 
 Procedure
 ---------
@@ -52,8 +53,10 @@ CANDIDATES = (
     ("R3P2DC", "none"),
     ("R5P2DC", "conic"),
     ("D2DC", "none"),
+    ("D2DC", "conic"),
     ("D3DC", "none"),
     ("KB2DC", "none"),
+    ("KB2DC", "conic"),
     ("KB3DC", "none"),
 )
 #: Early pruning: a candidate whose held-out score on its first folds exceeds the best

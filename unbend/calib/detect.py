@@ -93,31 +93,56 @@ def _to_gray_u8(image) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-def _subpix_half_window(corners: np.ndarray, pattern: tuple[int, int]) -> int:
-    """cornerSubPix half window: 5 (an 11 x 11 window) scaled to the square size.
+def _subpix_half_windows(corners: np.ndarray, pattern: tuple[int, int]) -> np.ndarray:
+    """cornerSubPix half window of every corner: 5 (an 11 x 11 window) scaled to the squares
+    around it.
 
-    The half window is a quarter of the smallest spacing between neighbouring corners, clamped
-    to [2, 10], so the window (2 * half + 1 wide) never reaches the neighbouring corners.
+    A corner's half window is a quarter of the distance to its nearest neighbour in the grid
+    (left, right, up or down), clamped to [2, 10], so its window (2 * half + 1 wide) never
+    reaches a neighbouring corner.  Per corner rather than per board: a tilted or strongly
+    distorted board has small squares on one side and large ones on the other (on synthetic
+    renders tilted 45-60 degrees, 0.062 px RMS against 0.088 px with the board's smallest
+    spacing for every corner; tests/test_detect.py).
     """
-    g = corners.reshape(pattern[1], pattern[0], 2)
+    cols, rows = pattern
+    g = corners.reshape(rows, cols, 2)
+    sp = np.full((rows, cols), np.inf)
     dr = np.linalg.norm(np.diff(g, axis=1), axis=-1)
     dc = np.linalg.norm(np.diff(g, axis=0), axis=-1)
-    spacing = float(min(dr.min(), dc.min()))
-    return int(np.clip(math.floor(spacing / 4.0), 2, 10))
+    sp[:, :-1] = np.minimum(sp[:, :-1], dr)
+    sp[:, 1:] = np.minimum(sp[:, 1:], dr)
+    sp[:-1, :] = np.minimum(sp[:-1, :], dc)
+    sp[1:, :] = np.minimum(sp[1:, :], dc)
+    sp[~np.isfinite(sp)] = 0.0
+    return np.clip(np.floor(sp.ravel() / 4.0), 2, 10).astype(int)
 
 
-#: Gaussian pre-blur (px sigma) of the image cornerSubPix refines on.  cornerSubPix is biased
-#: towards pixel boundaries on sharp images (0.07 px RMS on synthetic renders); a point-symmetric
-#: blur does not move an X-junction and brings that to 0.04 px (see tests/test_detect.py).
+#: Largest Gaussian pre-blur (px sigma) of the image cornerSubPix refines on.  cornerSubPix is
+#: biased towards pixel boundaries on sharp images (0.07 px RMS on synthetic renders); a
+#: point-symmetric blur does not move an X-junction and brings that to 0.04 px (see
+#: tests/test_detect.py).
 SUBPIX_BLUR_SIGMA = 1.5
+#: The pre-blur in proportion to the half window: ``sigma = min(SUBPIX_BLUR_SIGMA,
+#: SUBPIX_BLUR_PER_HALF * half)``.  A blur wide against the squares mixes the neighbouring
+#: edges into the X-junction: on synthetic renders (8x6 boards, noise 1 grey level) 1.5 px
+#: gives 0.13-0.29 px RMS on 10-14 px squares, where 0.75-1.0 px gives 0.04-0.08 px; from
+#: 20 px squares on 1.5 px is as good as any (tests/test_detect.py).
+SUBPIX_BLUR_PER_HALF = 0.3
 
 
-def refine_corners(gray, corners, pattern=(9, 6), blur_sigma: float = SUBPIX_BLUR_SIGMA) -> np.ndarray:
+def subpix_blur_sigma(half: int) -> float:
+    """The pre-blur (px sigma) for a cornerSubPix half window of ``half`` px."""
+    return float(min(SUBPIX_BLUR_SIGMA, SUBPIX_BLUR_PER_HALF * half))
+
+
+def refine_corners(gray, corners, pattern=(9, 6), blur_sigma: float | None = None) -> np.ndarray:
     """Refine chessboard corners with ``cv2.cornerSubPix``.
 
-    The window is 11 x 11 scaled to the square size (half window = a quarter of the smallest
-    neighbour spacing, clamped to 2 .. 10), the criteria 100 iterations / 1e-4 px, and the image
-    is Gaussian-blurred with ``blur_sigma`` px first (0: not).
+    Each corner's window is 11 x 11 scaled to the squares around it (half window = a quarter of
+    the distance to its nearest grid neighbour, clamped to 2 .. 10), the criteria 100
+    iterations / 1e-4 px, and the image is Gaussian-blurred first, by ``blur_sigma`` px (0: not;
+    ``None``, the default: in proportion to the corner's window, :func:`subpix_blur_sigma`, at
+    most 1.5 px).  Corners sharing a window size are refined in one ``cv2.cornerSubPix`` call.
 
     Parameters
     ----------
@@ -135,13 +160,21 @@ def refine_corners(gray, corners, pattern=(9, 6), blur_sigma: float = SUBPIX_BLU
     c = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
     if c.shape != (n, 2):
         raise ValueError(f"expected corners of shape ({n}, 2) for pattern {pattern}, got shape {c.shape}")
-    if not blur_sigma >= 0:
-        raise ValueError(f"expected a non-negative blur_sigma, got {blur_sigma!r}")
-    src = cv2.GaussianBlur(img, (0, 0), float(blur_sigma)) if blur_sigma > 0 else img
-    half = _subpix_half_window(c, pattern)
-    out = cv2.cornerSubPix(src, c.reshape(n, 1, 2).astype(np.float32), (half, half), (-1, -1),
-                           SUBPIX_CRITERIA)
-    return out.reshape(n, 2).astype(np.float64)
+    if blur_sigma is not None and not blur_sigma >= 0:
+        raise ValueError(f"expected a non-negative blur_sigma or None, got {blur_sigma!r}")
+    halves = _subpix_half_windows(c, pattern)
+    out = c.copy()
+    blurred: dict = {}
+    for half in np.unique(halves):
+        half = int(half)
+        sigma = subpix_blur_sigma(half) if blur_sigma is None else float(blur_sigma)
+        if sigma not in blurred:
+            blurred[sigma] = cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0 else img
+        m = halves == half
+        r = cv2.cornerSubPix(blurred[sigma], c[m].reshape(-1, 1, 2).astype(np.float32),
+                             (half, half), (-1, -1), SUBPIX_CRITERIA)
+        out[m] = r.reshape(-1, 2)
+    return out
 
 
 def detect_chessboard(gray, pattern=(9, 6), method: str = "auto", refine: bool = False) -> Optional[np.ndarray]:
@@ -150,7 +183,7 @@ def detect_chessboard(gray, pattern=(9, 6), method: str = "auto", refine: bool =
     Tries ``cv2.findChessboardCornersSB`` with ``CALIB_CB_EXHAUSTIVE | CALIB_CB_ACCURACY`` first;
     if that fails, ``cv2.findChessboardCorners`` (adaptive threshold, normalised image) refined
     by :func:`refine_corners` (``cv2.cornerSubPix``, 11 x 11 window scaled to the square size,
-    100 iterations / 1e-4 px, on a sigma 1.5 px blurred copy).
+    100 iterations / 1e-4 px, on a copy blurred in proportion to the window, at most sigma 1.5 px).
 
     Accuracy (tests/test_detect.py): on synthetic renders with distortion, SB is 0.02-0.03 px
     RMS on fronto-parallel and mildly tilted views but biased under strong perspective (0.09 and

@@ -92,7 +92,7 @@ def test_refine_improves_opencv_calibration_of_left_images(left_sb):
     """Held-out straightness after cv2.calibrateCamera (README protocol), SB vs SB + refine.
 
     README: 0.094 px with the 5-coefficient model on plain SB corners; measured here 0.0942 px,
-    and 0.0828 px with refine_corners.
+    and 0.0797 px with refine_corners.
     """
     obj = np.c_[S.board_corners((9, 6)), np.zeros(54)].astype(np.float32)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)

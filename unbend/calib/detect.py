@@ -190,7 +190,7 @@ def detect_chessboard(gray, pattern=(9, 6), method: str = "auto", refine: bool =
     0.15 px RMS at 25-40 degrees tilt); the classic path and ``refine=True`` give 0.03-0.06 px on
     the same views.  On the OpenCV ``left*.jpg`` images, the README protocol
     (``cv2.calibrateCamera`` on even detections, held-out straightness of odd ones) gives
-    0.094 px with plain SB corners and 0.083 px with ``refine=True``.  ``refine`` is off by
+    0.094 px with plain SB corners and 0.080 px with ``refine=True``.  ``refine`` is off by
     default so the results match plain OpenCV SB, as the figures in ``shared/data/README.md``.
 
     Parameters

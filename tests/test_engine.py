@@ -881,6 +881,59 @@ def test_newton_lattice_matches_per_pixel_newton(device, monkeypatch):
     assert small.pixels_per_item == 16
 
 
+def _twin_positions(u: Undistorter, refine: int):
+    """reference.lattice_maps of the float64 closed form + ``refine`` Newton steps."""
+    from unbend.calib.reference import lattice_maps
+
+    c, s = u.forward.centre, u.scale
+
+    def source_at(qx, qy):
+        px, py = c[0] + (qx - c[0]) / s, c[1] + (qy - c[1]) / s
+        x, y = u.inverse.apply(px, py)
+        return refine_newton(u.forward, px, py, x, y, refine)
+
+    return lattice_maps(source_at, u.size, u.pixels_per_item)
+
+
+@pytest.mark.parametrize("lens", ["bench", "wide-conic", "kannala-brandt"])
+def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens):
+    """-DLATTICE_FULL: the whole source position (the closed form and the
+    Newton steps) at the 16 lattice points of each 64-pixel work item,
+    interpolated linearly to its pixels.  Its maps equal the float64 twin
+    (reference.lattice_maps of the same closed form and steps) within float32
+    rounding (2e-4 px at positions up to 1024 px), its outputs are within 1 LSB
+    of the float64 bilinear at the twin's positions, and its positions are
+    within refine='auto''s 0.01 px of the exact inverse."""
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    size = (1024, 192)
+    cal = suite_calibration(lens, size)
+    refine = 1 if lens != "wide-conic" else 2
+    u = _built_with(monkeypatch, "-DLATTICE_FULL=1", cal, refine=refine, device=device)
+    require_feature(u, "lattice_full")
+    tx, ty = _twin_positions(u, refine)
+    _close_maps(u.maps(), (tx, ty), 2e-4)
+    img = textured((size[1], size[0]), np.uint8, seed=6)
+    ref = to_dtype(remap_bilinear(img, tx, ty, u.border, u.border_value), np.uint8)
+    assert np.abs(u(img).astype(int) - ref.astype(int)).max() <= 1
+    assert u.mapping_error["max_px"] <= 0.01
+
+
+def test_auto_refine_takes_the_full_lattice_where_it_is_within_tolerance(device):
+    """refine='auto' on a CPU frame a whole number of 64-pixel items wide tries
+    the full lattice first and keeps it (its measured worst case within 0.01 px);
+    an explicit refine, and a frame whose last item would overlap its
+    neighbour's pixels (1100 wide), keep the closed form at every pixel."""
+    cal = bench_calibration((1024, 160))
+    u = Undistorter(cal, device=device)
+    if u.pixels_per_item != 64:
+        pytest.skip("the lattice is for CPU devices")
+    assert "lattice_full" in u.features
+    assert u.mapping_error["max_px"] <= 0.01
+    assert "lattice_full" not in Undistorter(cal, refine=u.refine, device=device).features
+    assert "lattice_full" not in Undistorter(bench_calibration((1100, 160)), device=device).features
+
+
 def test_gain_lattice_matches_per_pixel_gain(device, monkeypatch):
     """An inverse with an angular gain on a lattice-wide frame: the gain's
     share of the closed form is computed at the lattice points with the
@@ -910,20 +963,26 @@ def test_gain_lattice_matches_per_pixel_gain(device, monkeypatch):
 def test_auto_refine_leaves_the_lattice_for_a_strong_kinked_gain(device):
     """A strong zero-order gain (a = 0.02: the gain's angle wraps, a kink
     along one ray, where the lattice's interpolation errs) on the wide lens,
-    1024x320: with the lattice even 2 steps miss 0.01 px (measured 0.0103 px
-    with the gain per pixel and the Newton steps on the lattice), so
-    refine='auto' builds the Newton steps at every pixel too (-DNO_LATTICE)
-    and meets it (measured 8e-5 px)."""
+    1100x320 (not a whole number of 64-pixel items wide, so the full
+    lattice is not tried): with the lattice even 2 steps miss 0.01 px
+    (measured 0.0103 px at 1024x320 with the gain per pixel and the Newton
+    steps on the lattice), so refine='auto' builds the Newton steps at every
+    pixel too (-DNO_LATTICE) and meets it (measured 8e-5 px).  At 1024x320 it
+    takes the full lattice, whose measured worst case is within 0.01 px."""
     from unbend.calib.model import Gain
     from unbend.workflows import bench_lenses as BL
 
-    size = (1024, 320)
-    fwd = BL.wide_lens(size, Gain("zero-order", {"a": 0.02, "b": 1.0, "alpha": 0.4}))
-    u = Undistorter(BL._brown_calibration(fwd, size), device=device)
+    gain = Gain("zero-order", {"a": 0.02, "b": 1.0, "alpha": 0.4})
+    size = (1100, 320)
+    u = Undistorter(BL._brown_calibration(BL.wide_lens(size, gain), size), device=device)
     if u.pixels_per_item != 64:
         pytest.skip("the lattice is for CPU devices")
     assert u.mapping_error["max_px"] <= 0.01
     assert "lattice" not in u.features and not u.newton_lattice
+    size = (1024, 320)
+    full = Undistorter(BL._brown_calibration(BL.wide_lens(size, gain), size), device=device)
+    assert full.mapping_error["max_px"] <= 0.01
+    assert "lattice_full" in full.features or not full.newton_lattice
 
 
 def test_wide_coordinates_match_eight_lanes(device, monkeypatch):
@@ -1066,3 +1125,38 @@ def test_lower_runtime_priority(device):
     if r["pocl"]:       # PoCL's pthread driver starts its workers when the device is listed
         assert 1 <= r["changed"] <= r["compute_units"] + 2
     assert r["nice"].count(19) == r["changed"] and r["again"] == r["changed"]
+
+
+@pytest.mark.parametrize("interpolation", ["bilinear", "nearest"])
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32], ids=lambda d: np.dtype(d).name)
+def test_groups_wholly_outside_the_source_are_the_border_value(device, interpolation, dtype):
+    """With the constant border, a group of lanes none of whose taps lies in
+    the source is stored as the border value without sampling (entry.cl,
+    SAMPLER_OUTSIDE_TEST): exactly the value the sampler gives there (the
+    float64 references give it too), on a fisheye 'fit' frame where many
+    groups lie wholly outside; the rest within the usual tolerance."""
+    from unbend.calib.reference import remap_nearest
+    from unbend.workflows.bench_lenses import _fisheye_calibration
+
+    size = (320, 240)
+    cal = _fisheye_calibration("kannala-brandt", size)
+    bv = 77.0 if dtype == np.uint8 else 0.3
+    u = Undistorter(cal, channels=1, dtype=dtype, framing="fit", border="constant",
+                    border_value=bv, interpolation=interpolation, device=device)
+    img = textured((size[1], size[0]), dtype, seed=9)
+    got = u(img)
+    mx, my = (m.astype(np.float64) for m in u.maps())
+    if interpolation == "bilinear":
+        out = ~((np.floor(mx) >= -1) & (np.floor(mx) <= size[0] - 1) &
+                (np.floor(my) >= -1) & (np.floor(my) <= size[1] - 1))
+        ref = to_dtype(remap_bilinear(img, mx, my, "constant", bv), dtype)
+    else:
+        out = ~((np.floor(mx + 0.5) >= 0) & (np.floor(mx + 0.5) <= size[0] - 1) &
+                (np.floor(my + 0.5) >= 0) & (np.floor(my + 0.5) <= size[1] - 1))
+        ref = to_dtype(remap_nearest(img, mx, my, "constant", bv), dtype)
+    n = (size[0] // u.vector_width) * u.vector_width
+    groups = out[:, :n].reshape(size[1], -1, u.vector_width).all(-1)
+    assert groups.mean() > 0.05, groups.mean()              # the path is exercised
+    b = np.asarray(bv, dtype)
+    assert np.all(got[out] == b) and np.all(ref[out] == b)
+    assert_close_to_reference(got, ref, dtype)

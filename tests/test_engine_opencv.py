@@ -263,3 +263,37 @@ def test_opencv_defines_switch_steps_by_coefficients():
     assert d14["OCV_IFX"] == 1.0 / 612.3 and d14["OCV_OX"] == -318.7 / 612.3
     for v in d14.values():
         codegen.define("X", v)          # every value is emittable
+
+
+def test_direct_lattice_for_a_mild_opencv_model(device):
+    """refine='auto' on a CPU frame a whole number of 64-pixel items wide tries
+    OpenCV's source positions on the lattice (16 points per 64-pixel work item,
+    interpolated; kernels/lattice.cl) and keeps them only where the measured
+    worst case is within 2.5e-3 px (uint8 outputs then stay within 1 LSB of the
+    float64 bilinear at OpenCV's own map).  A mild 5-coefficient lens at
+    1024x192: the maps equal the float64 twin (reference.lattice_maps of
+    OpenCVModel.distort) within float32 rounding, and the uint8 output is
+    within 1 LSB of remap_bilinear at OpenCVModel.maps."""
+    from unbend.calib.reference import lattice_maps
+
+    size = (1024, 192)
+    Km = np.array([[900.0, 0.0, 511.3], [0.0, 900.0, 95.6], [0.0, 0.0, 1.0]])
+    m = OpenCVModel(Km, [-0.05, 0.01, 0.0004, -0.0003, 0.0])
+    u = Undistorter(opencv_calibration(m, size), channels=1, dtype=np.uint8, device=device)
+    if u.pixels_per_item != 64:
+        pytest.skip("the lattice is for CPU devices")
+    assert "lattice_full" in u.features
+    assert u.mapping_error["max_px"] <= engine_mod.DIRECT_LATTICE_TOLERANCE_PX
+    tx, ty = lattice_maps(m.distort, size)
+    mx, my = u.maps()
+    assert max(np.abs(mx - tx).max(), np.abs(my - ty).max()) <= 2e-4
+    rng = np.random.default_rng(8)
+    img = rng.integers(0, 256, (size[1], size[0]), dtype=np.uint8)
+    ox, oy = m.maps(size)
+    ref = to_dtype(remap_bilinear(img, ox, oy, u.border, u.border_value), np.uint8)
+    assert np.abs(u(img).astype(int) - ref.astype(int)).max() <= 1
+    # the suite's strong rational lens misses the tolerance on the lattice: per pixel
+    from unbend.workflows.bench_lenses import suite_calibration
+    strong = Undistorter(suite_calibration("opencv-rational", (1280, 960)), channels=1,
+                         dtype=np.uint8, device=device)
+    assert "lattice_full" not in strong.features

@@ -203,6 +203,48 @@ def output_positions(size, centre, scale: float = 1.0):
     return np.broadcast_to(px[None, :], (h, w)), np.broadcast_to(py[:, None], (h, w))
 
 
+def lattice_maps(source_at, size, pixels: int = 64, points: int = 16):
+    """Float64 twin of the kernel's full lattice (``kernels/lattice.cl`` with
+    ``-DLATTICE_FULL``): source positions computed at ``points`` lattice
+    points of every work item's ``pixels``-pixel row segment and interpolated
+    linearly to its pixels.
+
+    Work item ``i`` of a row covers columns ``ub .. ub + pixels - 1``,
+    ``ub = min(i * pixels, W - pixels)`` (the last item is moved back to end
+    at the frame's edge, as the kernel's ``ROW_AND_COLUMNS``); its lattice
+    points are at columns ``ub + k (pixels - 1) / (points - 1)``; pixel ``ub + j``
+    interpolates between points ``a = min(floor(q), points - 2)`` and ``a + 1``
+    with weight ``q - a``, ``q = j (points - 1) / (pixels - 1)``.
+    ``source_at(qx, qy)`` gives the float64 source position of output
+    positions (arrays; pixel centres at integer coordinates), e.g. the
+    closed-form inverse plus the kernel's Newton steps.  Returns float64
+    ``(map_x, map_y)`` of shape ``(H, W)`` (``W >= pixels``).
+    """
+    w, h = int(size[0]), int(size[1])
+    if w < pixels:
+        raise ValueError(f"lattice_maps: expected a frame at least {pixels} wide, got {w}")
+    starts = np.minimum(np.arange(0, w, pixels), w - pixels)
+    k = np.arange(points, dtype=np.float64) * (pixels - 1) / (points - 1)
+    qx = (starts[:, None] + k[None, :]).ravel()
+    v = np.arange(h, dtype=np.float64)
+    lx, ly = source_at(np.broadcast_to(qx[None, :], (h, qx.size)),
+                       np.broadcast_to(v[:, None], (h, qx.size)))
+    lx = np.asarray(lx, np.float64).reshape(h, starts.size, points)
+    ly = np.asarray(ly, np.float64).reshape(h, starts.size, points)
+    j = np.arange(pixels)
+    q = j * (points - 1) / (pixels - 1)
+    a = np.minimum(np.floor(q).astype(int), points - 2)
+    t = q - a
+    mx = np.empty((h, w))
+    my = np.empty((h, w))
+    for i, ub in enumerate(starts):     # later items overwrite the overlap, as in the kernel
+        ox = lx[:, i, a] + t * (lx[:, i, a + 1] - lx[:, i, a])
+        oy = ly[:, i, a] + t * (ly[:, i, a + 1] - ly[:, i, a])
+        mx[:, ub:ub + pixels] = ox
+        my[:, ub:ub + pixels] = oy
+    return mx, my
+
+
 def reference_maps(forward: BrownModel, size, scale: float = 1.0, tol: float = 1e-10,
                    max_iter: int = 50, strict: bool = True):
     """Exact source-position maps of a frame: the Newton inverse of ``forward``.

@@ -73,6 +73,16 @@ GPU_VECTOR_WIDTH = 1
 #: (kernels/lattice.cl; measured about 20 % off the 1080p
 #: gray8 kernel, and 4e-5 px on the worst-case mapping error of the bench lens)
 CPU_PIXELS_PER_ITEM = 64
+#: refine="auto" tries these build options first on the lattice layout (PPW 64):
+#: the whole source position on the lattice (kernels/lattice.cl), taken where its
+#: measured worst-case mapping error is within REFINE_TOLERANCE_PX, on frames whose
+#: width is a multiple of 64
+FULL_LATTICE_OPTIONS = ("-DLATTICE_FULL=1",)
+#: the same for OpenCV calibrations, with a tolerance that keeps uint8 outputs within
+#: 1 LSB of the float64 bilinear at OpenCV's own map: a position error e moves a
+#: bilinear uint8 sample by at most 255 (|ex| + |ey|) <= 255 sqrt(2) e, under 0.9 LSB
+#: for e <= 2.5e-3 px, so the two round at most 1 apart
+DIRECT_LATTICE_TOLERANCE_PX = 2.5e-3
 #: the lattice's interpolation error grows as the frame shrinks (the same lens
 #: at a smaller size bends faster per pixel): on the bench lens, float64,
 #: 4.7e-5 px max at 1920 wide, 7.1e-5 at 1280, 1.1e-4 at 640, 2.8e-4 at 96
@@ -422,11 +432,15 @@ class Undistorter:
         self.vector_width, self.pixels_per_item, self.addons = kernel_layout(
             self._cpu, w, self.portable)
         self._check_device_memory()
-        #: extra build options: ["-DNO_GAIN_LATTICE=1"] where refine="auto" found
-        #: the gain on the lattice short of the tolerance and the per-pixel gain not
+        #: extra build options chosen by refine="auto": FULL_LATTICE_OPTIONS where the
+        #: whole source position on the lattice is within the tolerance, else
+        #: ["-DNO_GAIN_LATTICE=1"] where it found the gain on the lattice short of
+        #: the tolerance and the per-pixel gain not
         self._extra_options = []
         if self.opencv is not None:
             self.refine = 0
+            if plan.refine == "auto":
+                self._mapping_error = self._auto_direct_lattice()
         elif plan.refine == "auto":
             self.refine, self._mapping_error = self._auto_refine()
         else:
@@ -566,9 +580,23 @@ class Undistorter:
         if hit is not None:
             self._extra_options = list(hit[2])
             return hit[0], dict(hit[1])
-        best, options = self._auto_steps(), []
+        best = None
+        if self.inverse is not None and self.pixels_per_item == 64 and self.size[0] % 64 == 0:
+            # the whole source position on the lattice (kernels/lattice.cl,
+            # -DLATTICE_FULL): no model evaluation per pixel, kept only where its
+            # measured worst-case error over the output frame is within the tolerance.
+            # Only on frames a whole number of work items wide: elsewhere the last
+            # item of a row is moved back over its neighbour's pixels, and two
+            # lattices would write (slightly) different values there
+            self._extra_options = list(FULL_LATTICE_OPTIONS)
+            cand = self._auto_steps()
+            if cand[1]["max_px"] <= REFINE_TOLERANCE_PX:
+                best, options = cand, list(FULL_LATTICE_OPTIONS)
+            self._extra_options = []
+        if best is None:
+            best, options = self._auto_steps(), []
         inv_gain = getattr(getattr(self.inverse, "gain", None), "kind", "none")  # fisheye: none
-        if self.inverse is not None and self.pixels_per_item == 64 and (
+        if not options and self.inverse is not None and self.pixels_per_item == 64 and (
                 inv_gain != "none" or self.forward.gain.kind != "none"):
             # the lattice (kernels/lattice.cl) interpolates the gain's share and
             # the Newton correction; a strong gain with a kink (zero- and
@@ -581,7 +609,7 @@ class Undistorter:
                 cand = self._auto_steps()
                 if cand[1]["max_px"] < best[1]["max_px"]:
                     best, options = cand, extra
-            self._extra_options = list(options)
+        self._extra_options = list(options)
         if best[1]["max_px"] > REFINE_TOLERANCE_PX:
             log.warning("refine='auto': even %d Newton steps leave a worst-case mapping error of "
                         "%.3g px (> %g px) over the output frame; using %d", MAX_REFINE,
@@ -589,6 +617,30 @@ class Undistorter:
         with _auto_lock:
             _auto_cache[key] = (best[0], dict(best[1]), list(self._extra_options))
         return best
+
+    def _auto_direct_lattice(self):
+        """refine='auto' for an OpenCV calibration (no Newton steps): the
+        source positions on the lattice (-DLATTICE_FULL, kernels/lattice.cl),
+        kept where the measured worst case over the output frame is within
+        DIRECT_LATTICE_TOLERANCE_PX and every output pixel has a source
+        position (a lattice point behind the camera would be interpolated);
+        returns that measure, or None (the per-pixel kernel, measured when
+        asked)."""
+        if not (self.pixels_per_item == 64 and self.size[0] % 64 == 0):
+            return None
+        key = ("direct", self.device.int_ptr, repr(self.opencv.to_dict()), self.size,
+               _check_stride(self.size), self.vector_width, self.pixels_per_item, self.addons)
+        with _auto_lock:
+            hit = _auto_cache.get(key)
+        if hit is None:
+            self._extra_options = list(FULL_LATTICE_OPTIONS)
+            err = self._measure(self._build(0, image=False), 0)
+            take = err["max_px"] <= DIRECT_LATTICE_TOLERANCE_PX and err["unconverged"] == 0
+            hit = (dict(err) if take else None, list(FULL_LATTICE_OPTIONS) if take else [])
+            with _auto_lock:
+                _auto_cache[key] = hit
+        self._extra_options = list(hit[1])
+        return None if hit[0] is None else dict(hit[0])
 
     def _auto_steps(self):
         """(refine, mapping error): the fewest steps within REFINE_TOLERANCE_PX, else MAX_REFINE's."""

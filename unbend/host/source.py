@@ -66,6 +66,9 @@ FEATURES = {
     "floor_ps": (512, "NO_FLOOR_PS", "bilinear sampler: the positions' floor as one vroundps (x86 AVX)"),
     "interior_round": (1024, "NO_INTERIOR_ROUND", "x86 AVX2 uint8 grey and RGBA: interior lanes "
                                                   "rounded without the clamp that cannot bind"),
+    "lattice_full": (2048, None, "the whole source position (closed form and Newton steps) on the "
+                                 "lattice, interpolated to every pixel (-DLATTICE_FULL, chosen by "
+                                 "refine='auto' where its measured error is within tolerance)"),
 }
 
 

@@ -15,12 +15,23 @@
     const int ub = ub0 > W - PPW ? W - PPW : ub0
 
 /* VW pixels from column ub at offsets (bx, by): the common case first, every
- * lane's taps inside (the sampler's SAMPLER_INTERIOR_TEST) */
+ * lane's taps inside (the sampler's SAMPLER_INTERIOR_TEST); then, with the
+ * constant border, every lane's taps outside (SAMPLER_OUTSIDE_TEST, where the
+ * sampler defines it: the border value, stored without sampling; the frame
+ * a wide or fisheye lens leaves outside its source) */
+#ifdef SAMPLER_OUTSIDE_TEST
+#define SAMPLE_OUTSIDE(uu, ubb, bxx, byy)                                                    \
+        else if (border == 0 && ALL_LANES(SAMPLER_OUTSIDE_TEST(uu, bxx, byy)))              \
+            store_border(dst, W, v, ubb, border_value);
+#else
+#define SAMPLE_OUTSIDE(uu, ubb, bxx, byy)
+#endif
 #define SAMPLE_VW(uu, ubb, bxx, byy)                                                         \
     {                                                                                        \
         const vi in = SAMPLER_INTERIOR_TEST(uu, bxx, byy);                                   \
         if (ALL_LANES(in))                                                                   \
             sample_store(src, dst, W, H, border, border_value, uu, v, ubb, bxx, byy, 1);     \
+        SAMPLE_OUTSIDE(uu, ubb, bxx, byy)                                                    \
         else                                                                                 \
             sample_store(src, dst, W, H, border, border_value, uu, v, ubb, bxx, byy, 0);     \
     }
@@ -179,10 +190,16 @@ __kernel void maps(__global float *restrict map_x, __global float *restrict map_
 #define FEATURE_INTERIOR_ROUND 0
 #endif
 
+#if defined(LATTICE) && defined(LATTICE_FULL)
+#define FEATURE_LATTICE_FULL 2048
+#else
+#define FEATURE_LATTICE_FULL 0
+#endif
+
 __kernel void features(__global int *out)
 {
     out[0] = FEATURE_ROW_WINDOWS | FEATURE_WIDE_SAMPLER | FEATURE_WIDE_COORDS | FEATURE_FAST_RECIP |
              FEATURE_LATTICE | FEATURE_ROW_POLY | FEATURE_NEWTON_WRITTEN_OUT | FEATURE_ROW_WORDS |
              FEATURE_GAIN_LATTICE | FEATURE_FLOOR_PS |
-             FEATURE_INTERIOR_ROUND;
+             FEATURE_INTERIOR_ROUND | FEATURE_LATTICE_FULL;
 }

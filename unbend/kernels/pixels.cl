@@ -121,3 +121,22 @@ INLINE vf SAT_ROUND(const vf val)
 #else
 #define SAMPLER_STORE_ALIGNED_C1
 #endif
+
+/* store_border: the VW pixels from column ub of row v all take the constant
+ * border value, converted as the samplers convert a sample (rounded half up;
+ * the host validates it to lie in the dtype's range).  For VW lanes whose
+ * taps all lie outside the image (SAMPLER_OUTSIDE_TEST of the sampler, with
+ * the constant border): the value every tap would have given, without the
+ * loads and the interpolation. */
+INLINE void store_border(__global pix_t *restrict dst, const int W, const int v, const int ub,
+                         const float border_value)
+{
+#if DTYPE == 2
+    const pix_t b = border_value;
+#else
+    const pix_t b = (pix_t)(border_value + 0.5f);
+#endif
+    __global pix_t *q = dst + (v * W + ub) * CHANNELS;
+    for (int k = 0; k < VW * CHANNELS; ++k)
+        q[k] = b;
+}

@@ -527,6 +527,11 @@ def kernel_ops_per_pixel(und) -> dict:
         newton = (closed + newton + 2 + (row_poly if gain_lattice else 0)) * 16 / 64 + 2 * 5
         if gain_lattice:
             closed = row_poly                           # per pixel: the inverse without its gain
+        if "lattice_full" in und.features:
+            # the whole displacement on the lattice: per pixel only the picks and lerps
+            newton = (closed + und.refine * _newton_ops(len(fwd.radial), len(fwd.tangential),
+                                                        fwd.gain.kind) + 2) * 16 / 64 + 2 * 5
+            closed = 0
     coords = int(round(closed + newton + 2 + (2 if und.scale != 1.0 else 0)))   # LEN * d (+ ax * SM1)
     sample = 11                                         # interior test (4 compares, 3 ands, converts)
     sample += 12 + 7                                    # floor, weights; tap indices

@@ -417,7 +417,8 @@ def format_lens_markdown(report: dict) -> str:
     for c in report["cases"]:
         S, R, E = c["stats"], c["ratios_vs_cv2_remap_32f"], c["mapping_error"]
         P = c["paired_ratios_vs_cv2_remap_32f"]
-        lat = " (lattice)" if c["newton_lattice"] else ""
+        lat = (" (full lattice)" if "lattice_full" in (c.get("features") or []) else
+               " (lattice)" if c["newton_lattice"] else "")
         lines.append(
             f"| {c['lens']} | {c['size'][0]}x{c['size'][1]} | {c['case']} | {c['refine']}{lat} "
             f"| {_x(P['e2e'])} [{P['e2e_q25']:.2f}-{P['e2e_q75']:.2f}] "

@@ -115,13 +115,35 @@
 
 #define FISH_HALF_PI 1.57079632679489662f
 
+/* tan(t) for t in [0, pi/2), inline (PoCL 3.0 compiles a vector tan() to an
+ * out-of-line sincos call): on [0, pi/4] t P(t^2), P a degree-6 least-squares
+ * fit in t^2 of tan(t)/t on Chebyshev nodes, within 1.5e-7 relative in float32
+ * (measured over [0, pi/4]); above it tan t = 1 / tan(pi/2 - t), with pi/2 - t
+ * formed exactly (pi/2 split in two floats; t >= pi/4 makes HI - t exact).
+ * At t >= pi/2 the result is meaningless; the callers flag those points. */
+INLINE cf tan_poly(const cf t)
+{
+    const ci big = t > 0.785398163397448310f;
+    const cf x = big ? (1.57079637050628662f - t) + -4.37113900018624283e-8f : t;
+    const cf z = x * x;
+    cf p = 0.009449327364563942f;
+    p = p * z + 0.00298545160330832f;
+    p = p * z + 0.024539386853575706f;
+    p = p * z + 0.053368501365184784f;
+    p = p * z + 0.13339616358280182f;
+    p = p * z + 0.333330899477005f;
+    p = p * z + 1.0f;
+    p = p * x;
+    return big ? 1.0f / p : p;
+}
+
 INLINE void inverse_displacement(const cf x, const float y, cf *dx, cf *dy)
 {
     const float m[6] = {FINV_M1, FINV_M2, FINV_M3, FINV_M4, FINV_M5, FINV_M6};
     const cf r2 = x * x + y * y;
 #if FISH_FAMILY == 0
     const cf w = sqrt(r2) * FINV_W;
-    const cf t = atan(w);
+    const cf t = atan2_poly(w, (cf)(1.0f));   /* atan(w), w >= 0, inline (models/gain.cl) */
     const ci nz = w > 0.0f;
     cf ratio = nz ? t / (nz ? w : 1.0f) : 1.0f;
     const cf t2 = t * t;
@@ -166,10 +188,10 @@ INLINE void forward_terms(const cf X, const cf Y, cf *exp, cf *eyp,
     const ci small = th < 0.3f;
     /* T - 1 = tan(th)/th - 1 and h = (th sec^2 th - tan th) / th^3, series below 0.3 */
     const cf ths = small ? 1.0f : th;
-    const cf tn = tan(ths);
+    const cf tn = tan_poly(ths);
     const cf Tm1_big = tn / ths - 1.0f;
-    const cf cs = cos(ths);
-    const cf h_big = (ths / (cs * cs) - tn) / (ths * ths * ths);
+    /* sec^2 = 1 + tan^2: no cos() */
+    const cf h_big = (ths * (1.0f + tn * tn) - tn) / (ths * ths * ths);
     const cf Tm1_s = t2 * (1.0f / 3.0f + t2 * (2.0f / 15.0f + t2 * (17.0f / 315.0f + t2 * (62.0f / 2835.0f))));
     const cf h_s = 2.0f / 3.0f + t2 * (8.0f / 15.0f + t2 * (34.0f / 105.0f + t2 * (496.0f / 2835.0f)));
     const cf Tm1 = small ? Tm1_s : Tm1_big;

@@ -149,9 +149,11 @@
  *   [(X, Y, W) = T (xd, yd, 1), xd = X / W, yd = Y / W  (W == 0: no division)]  (TILT)
  *   source = (fx xd + cx, fy yd + cy)
  * The y terms are per row (scalars). */
-INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
+/* at output columns fu (CW lanes; integers, or the lattice's fractional
+ * columns: lattice.cl with -DLATTICE_FULL) of row v */
+#define SOURCE_OFFSET_F 1
+INLINE void source_offset_f(const cf fu, const int v, cf *bx, cf *by)
 {
-    const cf fu = CTO_F(u);
 #if RECTIFY
     /* rectified (R, P; cv2.initUndistortRectifyMap(K, D, R, P)): the ray
      * (X, Y, W) = H (u, v, 1), H = OCV_H0..H8 = inv(P[:, :3] R), divided as
@@ -193,6 +195,11 @@ INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
 #endif
     *bx = (OCV_FX * xd + OCV_CX) - fu;
     *by = (OCV_FY * yd + OCV_CY) - (float)v;
+}
+
+INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
+{
+    source_offset_f(CTO_F(u), v, bx, by);
 }
 
 #endif /* INVERSE_KIND == 1 */

@@ -92,9 +92,11 @@ INLINE cf fe_atan_ratio(const cf rho, const cf w)
                   - 3.33329491539e-1f) * z * a + a);
 }
 
-INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
+/* at output columns fu (CW lanes; integers, or the lattice's fractional
+ * columns: lattice.cl with -DLATTICE_FULL) of row v */
+#define SOURCE_OFFSET_F 1
+INLINE void source_offset_f(const cf fu, const int v, cf *bx, cf *by)
 {
-    const cf fu = CTO_F(u);
     const float fv = (float)v;
     const cf X = fu * FE_H0 + (fv * FE_H1 + FE_H2);
     const cf Y = fu * FE_H3 + (fv * FE_H4 + FE_H5);
@@ -112,6 +114,11 @@ INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
     const cf far_y = Y > 0.0f ? (cf)(-FE_BIG) : (cf)(FE_BIG);
     *bx = (Wr > 0.0f ? su : far_x) - fu;
     *by = (Wr > 0.0f ? sv : far_y) - fv;
+}
+
+INLINE void source_offset(const ci u, const int v, cf *bx, cf *by)
+{
+    source_offset_f(CTO_F(u), v, bx, by);
 }
 
 #endif /* INVERSE_KIND == 2 */

@@ -28,6 +28,15 @@
     ((bxx >= TO_F(-(uu))) & (bxx < TO_F(W - 1 - (uu))) &                                     \
      (byy >= (float)(-v)) & (byy < (float)(H - 1 - v)))
 
+/* the lanes none of whose four taps is inside the image (NaN and infinite
+ * positions included): the floor x0 of the column is below -1 or at least W
+ * (taps x0 and x0 + 1 both outside), or the same for the row.  With the
+ * constant border these lanes are the border value (entry.cl, store_border):
+ * t00 + wx (t10 - t00) with four equal taps is that value exactly. */
+#define SAMPLER_OUTSIDE_TEST(uu, bxx, byy)                                                   \
+    (!((bxx >= TO_F(-1 - (uu))) & (bxx < TO_F(W - (uu))) &                                   \
+       (byy >= (float)(-1 - v)) & (byy < (float)(H - v))))
+
 /* One channel: select the taps from the pairs, border, Eq 2-2, convert. */
 /* border mode (a kernel argument, uniform): 0 constant, 1 replicate */
 #define BORDER_TAPS                                                  \

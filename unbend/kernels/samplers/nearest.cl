@@ -22,6 +22,14 @@
     ((bxx >= TO_F(-(uu)) - 0.25f) & (bxx < TO_F(W - 1 - (uu)) + 0.25f) &                     \
      (byy >= (float)(-v) - 0.25f) & (byy < (float)(H - 1 - v) + 0.25f))
 
+/* the lanes whose pixel is outside the image (NaN and infinite positions
+ * included), a quarter pixel beyond the edge of [-0.5, W - 0.5) so that the
+ * float32 rounding of b + 0.5 cannot pick an edge pixel: with the constant
+ * border these lanes are the border value (entry.cl, store_border). */
+#define SAMPLER_OUTSIDE_TEST(uu, bxx, byy)                                                   \
+    (!((bxx >= TO_F(-(uu)) - 0.75f) & (bxx < TO_F(W - (uu)) - 0.25f) &                       \
+       (byy >= (float)(-v) - 0.75f) & (byy < (float)(H - v) - 0.25f)))
+
 #if DTYPE == 2
 #define BORDER_PIX(bv) (bv)
 #else

@@ -881,7 +881,7 @@ def test_newton_lattice_matches_per_pixel_newton(device, monkeypatch):
     assert small.pixels_per_item == 16
 
 
-def _twin_positions(u: Undistorter, refine: int):
+def _twin_positions(u: Undistorter, refine: int, rows: int = 1):
     """reference.lattice_maps of the float64 closed form + ``refine`` Newton steps."""
     from unbend.calib.reference import lattice_maps
 
@@ -892,26 +892,40 @@ def _twin_positions(u: Undistorter, refine: int):
         x, y = u.inverse.apply(px, py)
         return refine_newton(u.forward, px, py, x, y, refine)
 
-    return lattice_maps(source_at, u.size, u.pixels_per_item)
+    return lattice_maps(source_at, u.size, u.pixels_per_item, rows=rows)
 
 
+@pytest.mark.parametrize("rows", [1, 4])
 @pytest.mark.parametrize("lens", ["bench", "wide-conic", "kannala-brandt"])
-def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens):
+def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens, rows):
     """-DLATTICE_FULL: the whole source position (the closed form and the
     Newton steps) at the 16 lattice points of each 64-pixel work item,
     interpolated linearly to its pixels.  Its maps equal the float64 twin
     (reference.lattice_maps of the same closed form and steps) within float32
     rounding (2e-4 px at positions up to 1024 px), its outputs are within 1 LSB
     of the float64 bilinear at the twin's positions, and its positions are
-    within refine='auto''s 0.01 px of the exact inverse."""
+    within refine='auto''s 0.01 px of the exact inverse.  With -DLATTICE_ROWS=4
+    the lattice runs on every 4th row and is blended between rows (the twin
+    with rows=4; 190 rows: the last item's rows are clamped to the frame)."""
     from unbend.workflows.bench_lenses import suite_calibration
 
-    size = (1024, 192)
+    size = (1024, 190)
     cal = suite_calibration(lens, size)
     refine = 1 if lens != "wide-conic" else 2
-    u = _built_with(monkeypatch, "-DLATTICE_FULL=1", cal, refine=refine, device=device)
+    if rows == 1:
+        u = _built_with(monkeypatch, "-DLATTICE_FULL=1", cal, refine=refine, device=device)
+    else:
+        real = engine_mod.get_program
+        with monkeypatch.context() as m:
+            m.setattr(engine_mod, "get_program", lambda ctx, src, opts=(): real(
+                ctx, src, list(opts) + ["-DLATTICE_FULL=1", f"-DLATTICE_ROWS={rows}"]))
+            m.setattr(Undistorter, "_rows_per_item", lambda self: rows)
+            u = Undistorter(cal, refine=refine, device=device)
+            u(textured((size[1], size[0]), np.uint8))      # builds the image kernel here
+        require_feature(u, "lattice_rows")
+        u._rows_per_item = lambda: rows
     require_feature(u, "lattice_full")
-    tx, ty = _twin_positions(u, refine)
+    tx, ty = _twin_positions(u, refine, rows)
     _close_maps(u.maps(), (tx, ty), 2e-4)
     img = textured((size[1], size[0]), np.uint8, seed=6)
     ref = to_dtype(remap_bilinear(img, tx, ty, u.border, u.border_value), np.uint8)

@@ -272,8 +272,9 @@ def test_direct_lattice_for_a_mild_opencv_model(device):
     worst case is within 2.5e-3 px (uint8 outputs then stay within 1 LSB of the
     float64 bilinear at OpenCV's own map).  A mild 5-coefficient lens at
     1024x192: the maps equal the float64 twin (reference.lattice_maps of
-    OpenCVModel.distort) within float32 rounding, and the uint8 output is
-    within 1 LSB of remap_bilinear at OpenCVModel.maps."""
+    OpenCVModel.distort; on every 4th row, blended between, where the
+    two-dimensional lattice was taken) within float32 rounding, and the uint8
+    output is within 1 LSB of remap_bilinear at OpenCVModel.maps."""
     from unbend.calib.reference import lattice_maps
 
     size = (1024, 192)
@@ -284,7 +285,8 @@ def test_direct_lattice_for_a_mild_opencv_model(device):
         pytest.skip("the lattice is for CPU devices")
     assert "lattice_full" in u.features
     assert u.mapping_error["max_px"] <= engine_mod.DIRECT_LATTICE_TOLERANCE_PX
-    tx, ty = lattice_maps(m.distort, size)
+    rows = engine_mod.LATTICE_ROWS if "lattice_rows" in u.features else 1
+    tx, ty = lattice_maps(m.distort, size, rows=rows)
     mx, my = u.maps()
     assert max(np.abs(mx - tx).max(), np.abs(my - ty).max()) <= 2e-4
     rng = np.random.default_rng(8)
@@ -294,6 +296,13 @@ def test_direct_lattice_for_a_mild_opencv_model(device):
     assert np.abs(u(img).astype(int) - ref.astype(int)).max() <= 1
     # the suite's strong rational lens misses the tolerance on the lattice: per pixel
     from unbend.workflows.bench_lenses import suite_calibration
-    strong = Undistorter(suite_calibration("opencv-rational", (1280, 960)), channels=1,
-                         dtype=np.uint8, device=device)
+    big = (1280, 960)
+    cal = suite_calibration("opencv-rational", big)
+    strong = Undistorter(cal, channels=1, dtype=np.uint8, device=device)
     assert "lattice_full" not in strong.features
+    # after the lattice trials the engine runs (and launches) the per-pixel kernel
+    img = rng.integers(0, 256, (big[1], big[0]), dtype=np.uint8)
+    ox, oy = cal.opencv.maps(big)
+    ref = to_dtype(remap_bilinear(img, ox, oy, strong.border, strong.border_value), np.uint8)
+    assert np.abs(strong(img).astype(int) - ref.astype(int)).max() <= 1
+    assert strong.mapping_error["max_px"] < 1e-3

@@ -203,7 +203,7 @@ def output_positions(size, centre, scale: float = 1.0):
     return np.broadcast_to(px[None, :], (h, w)), np.broadcast_to(py[:, None], (h, w))
 
 
-def lattice_maps(source_at, size, pixels: int = 64, points: int = 16):
+def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int = 1):
     """Float64 twin of the kernel's full lattice (``kernels/lattice.cl`` with
     ``-DLATTICE_FULL``): source positions computed at ``points`` lattice
     points of every work item's ``pixels``-pixel row segment and interpolated
@@ -217,18 +217,39 @@ def lattice_maps(source_at, size, pixels: int = 64, points: int = 16):
     with weight ``q - a``, ``q = j (points - 1) / (pixels - 1)``.
     ``source_at(qx, qy)`` gives the float64 source position of output
     positions (arrays; pixel centres at integer coordinates), e.g. the
-    closed-form inverse plus the kernel's Newton steps.  Returns float64
-    ``(map_x, map_y)`` of shape ``(H, W)`` (``W >= pixels``).
+    closed-form inverse plus the kernel's Newton steps.  With ``rows`` R > 1
+    (``-DLATTICE_ROWS``) the lattice runs on rows ``vt = R k`` and ``vb =
+    min(vt + R, H - 1)`` only, and row ``v`` in ``[vt, vt + R)`` takes their
+    blend ``(v - vt) / (vb - vt)`` before the interpolation along the row.
+    Returns float64 ``(map_x, map_y)`` of shape ``(H, W)`` (``W >= pixels``).
     """
     w, h = int(size[0]), int(size[1])
     if w < pixels:
         raise ValueError(f"lattice_maps: expected a frame at least {pixels} wide, got {w}")
+    if not (isinstance(rows, (int, np.integer)) and rows >= 1):
+        raise ValueError(f"lattice_maps: expected rows >= 1, got {rows!r}")
     starts = np.minimum(np.arange(0, w, pixels), w - pixels)
     k = np.arange(points, dtype=np.float64) * (pixels - 1) / (points - 1)
     qx = (starts[:, None] + k[None, :]).ravel()
     v = np.arange(h, dtype=np.float64)
-    lx, ly = source_at(np.broadcast_to(qx[None, :], (h, qx.size)),
-                       np.broadcast_to(v[:, None], (h, qx.size)))
+    if rows > 1:
+        vt = (np.arange(h) // rows) * rows
+        vb = np.minimum(vt + rows, h - 1)
+        lrows = np.unique(np.concatenate([vt, vb])).astype(np.float64)
+    else:
+        lrows = v
+    lx, ly = source_at(np.broadcast_to(qx[None, :], (lrows.size, qx.size)),
+                       np.broadcast_to(lrows[:, None], (lrows.size, qx.size)))
+    if rows > 1:
+        at = {int(r): i for i, r in enumerate(lrows)}
+        it = np.array([at[int(r)] for r in vt])
+        ib = np.array([at[int(r)] for r in vb])
+        den = (vb - vt).astype(np.float64)
+        t = np.where(den > 0, (np.arange(h) - vt) / np.where(den > 0, den, 1.0), 0.0)[:, None]
+        lx = np.asarray(lx, np.float64)
+        ly = np.asarray(ly, np.float64)
+        lx = lx[it] + t * (lx[ib] - lx[it])
+        ly = ly[it] + t * (ly[ib] - ly[it])
     lx = np.asarray(lx, np.float64).reshape(h, starts.size, points)
     ly = np.asarray(ly, np.float64).reshape(h, starts.size, points)
     j = np.arange(pixels)

@@ -78,6 +78,10 @@ CPU_PIXELS_PER_ITEM = 64
 #: measured worst-case mapping error is within REFINE_TOLERANCE_PX, on frames whose
 #: width is a multiple of 64
 FULL_LATTICE_OPTIONS = ("-DLATTICE_FULL=1",)
+#: rows per work item of the two-dimensional full lattice, tried first: the lattice on
+#: every LATTICE_ROWS-th row, blended between (kernels/lattice.cl, -DLATTICE_ROWS)
+LATTICE_ROWS = 4
+FULL_LATTICE_2D_OPTIONS = FULL_LATTICE_OPTIONS + (f"-DLATTICE_ROWS={LATTICE_ROWS}",)
 #: the same for OpenCV calibrations, with a tolerance that keeps uint8 outputs within
 #: 1 LSB of the float64 bilinear at OpenCV's own map: a position error e moves a
 #: bilinear uint8 sample by at most 255 (|ex| + |ey|) <= 255 sqrt(2) e, under 0.9 LSB
@@ -588,10 +592,12 @@ class Undistorter:
             # Only on frames a whole number of work items wide: elsewhere the last
             # item of a row is moved back over its neighbour's pixels, and two
             # lattices would write (slightly) different values there
-            self._extra_options = list(FULL_LATTICE_OPTIONS)
-            cand = self._auto_steps()
-            if cand[1]["max_px"] <= REFINE_TOLERANCE_PX:
-                best, options = cand, list(FULL_LATTICE_OPTIONS)
+            for opts in (FULL_LATTICE_2D_OPTIONS, FULL_LATTICE_OPTIONS):
+                self._extra_options = list(opts)
+                cand = self._auto_steps()
+                if cand[1]["max_px"] <= REFINE_TOLERANCE_PX:
+                    best, options = cand, list(opts)
+                    break
             self._extra_options = []
         if best is None:
             best, options = self._auto_steps(), []
@@ -633,10 +639,13 @@ class Undistorter:
         with _auto_lock:
             hit = _auto_cache.get(key)
         if hit is None:
-            self._extra_options = list(FULL_LATTICE_OPTIONS)
-            err = self._measure(self._build(0, image=False), 0)
-            take = err["max_px"] <= DIRECT_LATTICE_TOLERANCE_PX and err["unconverged"] == 0
-            hit = (dict(err) if take else None, list(FULL_LATTICE_OPTIONS) if take else [])
+            hit = (None, [])
+            for opts in (FULL_LATTICE_2D_OPTIONS, FULL_LATTICE_OPTIONS):
+                self._extra_options = list(opts)
+                err = self._measure(self._build(0, image=False), 0)
+                if err["max_px"] <= DIRECT_LATTICE_TOLERANCE_PX and err["unconverged"] == 0:
+                    hit = (dict(err), list(opts))
+                    break
             with _auto_lock:
                 _auto_cache[key] = hit
         self._extra_options = list(hit[1])
@@ -713,10 +722,11 @@ class Undistorter:
         work-groups (the kernel clamps, so extra items redo edge pixels).
         ``knl``: the kernel to launch (GPUs size the work-group from it; by
         default the undistort kernel)."""
+        rows = self._rows_per_item()        # the current build options' rows per item
         if self._cpu:
-            key = (self.size, self.pixels_per_item, LOCAL_SIZE)
+            key = (self.size, self.pixels_per_item, LOCAL_SIZE, rows)
         elif knl is None or knl is self._knl:
-            knl, key = self._knl, ("undistort", self.size, self.pixels_per_item)
+            knl, key = self._knl, ("undistort", self.size, self.pixels_per_item, rows)
         else:
             return self._compute_launch_size(knl)     # maps kernels: rare, sized each time
         cached = self._launches.get(key)
@@ -724,8 +734,16 @@ class Undistorter:
             cached = self._launches[key] = self._compute_launch_size(knl)
         return cached
 
+    def _rows_per_item(self) -> int:
+        """Rows per work item of the current build options (-DLATTICE_ROWS), else 1."""
+        for o in self._extra_options:
+            if o.startswith("-DLATTICE_ROWS="):
+                return int(o.split("=", 1)[1])
+        return 1
+
     def _compute_launch_size(self, knl=None):
         w, h = self.size
+        h = -(-h // self._rows_per_item())          # work items along y
         lx, ly = LOCAL_SIZE
         ppw = self.pixels_per_item
         gx = (w + ppw - 1) // ppw

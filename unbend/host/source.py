@@ -69,6 +69,9 @@ FEATURES = {
     "lattice_full": (2048, None, "the whole source position (closed form and Newton steps) on the "
                                  "lattice, interpolated to every pixel (-DLATTICE_FULL, chosen by "
                                  "refine='auto' where its measured error is within tolerance)"),
+    "lattice_rows": (4096, None, "the full lattice on every LATTICE_ROWS-th row only, blended "
+                                 "between rows (-DLATTICE_ROWS, chosen by refine='auto' where its "
+                                 "measured error is within tolerance)"),
 }
 
 

@@ -8,11 +8,23 @@
 /* Work items past the edge (the global size is rounded up to whole
  * work-groups) redo the last pixels of the row / the last row and store the
  * same values: no branches. */
+#ifdef LATTICE_2D
+/* LATTICE_ROWS rows per work item (lattice.cl): the item's first row vt (vtc:
+ * clamped to the frame) and the next item's vb carry the lattice; v is set per
+ * row in COORDINATE_GROUPS */
+#define ROW_AND_COLUMNS                                         \
+    const int vt = (int)get_global_id(1) * LATTICE_ROWS;        \
+    const int vtc = vt < H ? vt : H - 1;                        \
+    const int vb = vt + LATTICE_ROWS < H - 1 ? vt + LATTICE_ROWS : H - 1; \
+    const int ub0 = (int)get_global_id(0) * PPW;                \
+    const int ub = ub0 > W - PPW ? W - PPW : ub0
+#else
 #define ROW_AND_COLUMNS                                         \
     const int v0 = get_global_id(1);                            \
     const int v = v0 < H ? v0 : H - 1;                          \
     const int ub0 = (int)get_global_id(0) * PPW;                \
     const int ub = ub0 > W - PPW ? W - PPW : ub0
+#endif
 
 /* VW pixels from column ub at offsets (bx, by): the common case first, every
  * lane's taps inside (the sampler's SAMPLER_INTERIOR_TEST); then, with the
@@ -55,10 +67,21 @@
 
 /* The work item's PPW pixels, CW at a time: their source offsets (bx, by)
  * (per pixel, or with the Newton lattice), then PER_GROUP(u, ug, bx, by). */
-#ifdef LATTICE
+#ifdef LATTICE_2D
+#define COORDINATE_GROUPS(PER_GROUP)                                                         \
+    LATTICE_DECL2                                                                            \
+    for (int r_ = 0; r_ < LATTICE_ROWS; ++r_) {                                              \
+        const int v = vt + r_ < H ? vt + r_ : H - 1;                                         \
+        const float tr = vb > vtc ? (float)(v - vtc) / (float)(vb - vtc) : 0.0f;             \
+        LATTICE_ROW_DECL                                                                     \
+        FOR_GROUPS(PER_GROUP##_LAT)                                                          \
+    }
+#elif defined(LATTICE)
 #define COORDINATE_GROUPS(PER_GROUP)                                                         \
     LATTICE_DECL                                                                             \
     FOR_GROUPS(PER_GROUP##_LAT)
+#endif
+#ifdef LATTICE
 #define LAT_GROUP(g, PER_GROUP)                                                              \
     {                                                                                        \
         const int ug = ub + (g) * CW;                                                        \
@@ -195,11 +218,16 @@ __kernel void maps(__global float *restrict map_x, __global float *restrict map_
 #else
 #define FEATURE_LATTICE_FULL 0
 #endif
+#ifdef LATTICE_2D
+#define FEATURE_LATTICE_ROWS 4096
+#else
+#define FEATURE_LATTICE_ROWS 0
+#endif
 
 __kernel void features(__global int *out)
 {
     out[0] = FEATURE_ROW_WINDOWS | FEATURE_WIDE_SAMPLER | FEATURE_WIDE_COORDS | FEATURE_FAST_RECIP |
              FEATURE_LATTICE | FEATURE_ROW_POLY | FEATURE_NEWTON_WRITTEN_OUT | FEATURE_ROW_WORDS |
              FEATURE_GAIN_LATTICE | FEATURE_FLOOR_PS |
-             FEATURE_INTERIOR_ROUND | FEATURE_LATTICE_FULL;
+             FEATURE_INTERIOR_ROUND | FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS;
 }

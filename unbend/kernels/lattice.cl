@@ -69,6 +69,24 @@
         dy += ya + LAT_T##g * (yb - ya);                                                   \
         offsets(ax, ay, dx, dy, &bx, &by);                                                 \
     }
+#if defined(LATTICE_FULL) && defined(LATTICE_ROWS) && LATTICE_ROWS > 1
+/* the whole displacement at lattice chunk n of the row whose ay is AY */
+#define LAT_FULL_AT(n, AY, LX, LY)                                                         \
+    {                                                                                      \
+        const cf ax = (float)(ub - CXI) + (LAT_POS##n - CXF);                              \
+        cf tx, ty, dx, dy;                                                                 \
+        closed_form(ax, AY, &tx, &ty, &dx, &dy);                                           \
+        newton_steps(tx, ty, &dx, &dy);                                                    \
+        LX = dx;                                                                           \
+        LY = dy;                                                                           \
+    }
+#define LATTICE_CHUNK_T(n) cf lxt##n, lyt##n; LAT_FULL_AT(n, ayt, lxt##n, lyt##n)
+#define LATTICE_CHUNK_B(n) cf lxb##n, lyb##n; LAT_FULL_AT(n, ayb, lxb##n, lyb##n)
+#define LATTICE_DECL2                                                                      \
+    const float ayt = (float)(vtc - CYI) - CYF, ayb = (float)(vb - CYI) - CYF;             \
+    LAT_CHUNKS(LATTICE_CHUNK_T) LAT_CHUNKS(LATTICE_CHUNK_B)
+#define LATTICE_ROW_DECL const float ay = (float)(v - CYI) - CYF; LAT_CHUNKS(LATTICE_ROW)
+#endif
 #elif !defined(NEWTON_MODEL) && defined(SOURCE_OFFSET_F) && defined(LATTICE_FULL) && \
     PPW == 64 && VW == 8 && (CW == 8 || CW == 16) && !defined(NO_LATTICE)
 /* -DLATTICE_FULL for the direct models (models/opencv.cl, opencv_fisheye.cl:
@@ -94,4 +112,25 @@
         bx = xa + LAT_T##g * (xb - xa);                                                    \
         by = ya + LAT_T##g * (yb - ya);                                                    \
     }
+#if defined(LATTICE_ROWS) && LATTICE_ROWS > 1
+#define LATTICE_CHUNK_T(n) cf lxt##n, lyt##n; source_offset_f((float)ub + LAT_POS##n, vtc, &lxt##n, &lyt##n);
+#define LATTICE_CHUNK_B(n) cf lxb##n, lyb##n; source_offset_f((float)ub + LAT_POS##n, vb, &lxb##n, &lyb##n);
+#define LATTICE_DECL2 LAT_CHUNKS(LATTICE_CHUNK_T) LAT_CHUNKS(LATTICE_CHUNK_B)
+#define LATTICE_ROW_DECL LAT_CHUNKS(LATTICE_ROW)
+#endif
+#endif
+
+/* -DLATTICE_ROWS=R (with -DLATTICE_FULL): a work item does R rows of its 64
+ * columns, and the lattice runs on two of them only, the item's first row
+ * and the next item's (vt and vt + R, clamped to the frame): each row
+ * between takes the two lattices' linear blend (weight (v - vt) / (vb - vt))
+ * and interpolates along the row as before, so the lattice is bilinear in
+ * the frame and the model runs at 16 x 2 points per 64 R pixels.  entry.cl
+ * loops over the rows (LATTICE_2D); the host launches H / R rows of items.
+ * NumPy twin: reference.lattice_maps(rows=R). */
+#if defined(LATTICE) && defined(LATTICE_FULL) && defined(LATTICE_ROWS) && LATTICE_ROWS > 1 && \
+    defined(LATTICE_DECL2)
+#define LATTICE_2D 1
+#define LATTICE_ROW(n)                                                                     \
+    const cf lx##n = lxt##n + tr * (lxb##n - lxt##n), ly##n = lyt##n + tr * (lyb##n - lyt##n);
 #endif

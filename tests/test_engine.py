@@ -641,8 +641,10 @@ def require_feature(u: Undistorter, feature: str) -> None:
     would compare two builds of the same code."""
     if feature not in u.features:
         what = FEATURES[feature][2]
+        fmt = (f"{u.dtype.name} x {u.channels}" if u.dtype is not None and u.channels is not None
+               else "the format of its first image")
         pytest.skip(f"{feature} ({what}) is not compiled for {u.device.name.strip()!r}, "
-                    f"{getattr(u.dtype, 'name', None)} x {u.channels}, VW {u.vector_width}, PPW "
+                    f"{fmt}, VW {u.vector_width}, PPW "
                     f"{u.pixels_per_item}: compiled {u.features or 'no optional path'}")
 
 

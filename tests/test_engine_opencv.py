@@ -188,12 +188,16 @@ def test_scalar_and_narrow_vector_paths(device, monkeypatch, vector_width):
 
 
 def test_large_frame_precision(device):
-    """4096x4096: float32 within 1e-3 px of the float64 model (strided check
-    plus the last row and column)."""
+    """4096x4096, refine 0 (OpenCV's closed form at every pixel): float32
+    within 1e-3 px of the float64 model (strided check plus the last row and
+    column); refine='auto' (which may take the coordinate lattice) within
+    DIRECT_LATTICE_TOLERANCE_PX."""
     size = (4096, 4096)
     Kb = np.array([[3300.0, 0.0, 2049.37], [0.0, 3290.0, 2046.81], [0.0, 0.0, 1.0]])
     m = OpenCVModel(Kb, DISTS[14], Kb)
-    u = Undistorter(opencv_calibration(m, size), device=device)
+    auto = Undistorter(opencv_calibration(m, size), device=device)
+    assert auto.mapping_error["max_px"] <= engine_mod.DIRECT_LATTICE_TOLERANCE_PX
+    u = Undistorter(opencv_calibration(m, size), refine=0, device=device)
     mx, my = u.maps()
     s = 13
     uu, vv = np.arange(0, 4096, s, dtype=np.float64), np.arange(0, 4096, s, dtype=np.float64)

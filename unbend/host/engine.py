@@ -11,8 +11,8 @@
 * **compile**: build (or fetch from the program cache) the kernel
   specialised for this model, dtype, channel count, border and refinement;
   with ``refine="auto"`` measure the kernel's own source positions against
-  the exact float64 inverse and keep the fewest Newton steps that are good
-  enough;
+  the exact float64 inverse and keep the fewest Newton steps (and, on CPUs,
+  the coarsest coordinate lattice) that are good enough;
 * **call** (``__call__``): copy the image in, launch, copy the result out.
   Device buffers are allocated at the first call and reused afterwards.
 
@@ -310,11 +310,19 @@ class Undistorter:
         the exact float64 inverse (``reference.invert``) over the output
         frame -- every pixel for frames up to 4 MP (4 * 1024**2), every
         ``stride``-th row and column beyond; if even 2 steps miss it uses 2
-        and logs a warning.  With an explicit count the same figure is
-        measured lazily, on first access of :attr:`mapping_error`.
-        OpenCV calibrations: ``"auto"`` or 0 (the closed form is exact;
-        :attr:`mapping_error` is measured against the float64
-        ``OpenCVModel.maps``).
+        and logs a warning.  On CPU frames at least LATTICE_MIN_WIDTH wide and
+        a multiple of 64, ``"auto"`` first tries the whole source position on
+        a lattice (16 points per 64 pixels, on every 4th row and blended
+        between rows, then on every row; ``kernels/lattice.cl``), with the
+        same test: the first that stays within 0.01 px is kept (the
+        ``lattice_rows`` / ``lattice_full`` features).  That is faster, and
+        uses more of the tolerance (bench lens at 1280x960: 1.2e-3 px
+        against 1.6e-4 px per pixel).  An explicit count evaluates the closed
+        form at every pixel; the same figure is then measured lazily, on
+        first access of :attr:`mapping_error`.  OpenCV calibrations:
+        ``"auto"`` or 0 (the closed form is exact; :attr:`mapping_error` is
+        measured against the float64 ``OpenCVModel.maps``; ``"auto"`` takes
+        the lattice only within 2.5e-3 px, DIRECT_LATTICE_TOLERANCE_PX).
     device : ``None`` (``PYOPENCL_CTX`` or the default device), a string
         (``"0:0"``, ``"pocl"``, ``"nvidia"``) or a pyopencl Device, Context
         or CommandQueue (a queue is used as is, e.g. one with profiling).
@@ -592,12 +600,18 @@ class Undistorter:
             # Only on frames a whole number of work items wide: elsewhere the last
             # item of a row is moved back over its neighbour's pixels, and two
             # lattices would write (slightly) different values there
-            for opts in (FULL_LATTICE_2D_OPTIONS, FULL_LATTICE_OPTIONS):
-                self._extra_options = list(opts)
-                cand = self._auto_steps()
-                if cand[1]["max_px"] <= REFINE_TOLERANCE_PX:
-                    best, options = cand, list(opts)
-                    break
+            # two-dimensional first, with 0, 1, 2 steps; then the row lattice,
+            # only with the step count that came closest (one build, not three)
+            self._extra_options = list(FULL_LATTICE_2D_OPTIONS)
+            cand, errors = self._auto_steps(keep=True)
+            if cand[1]["max_px"] <= REFINE_TOLERANCE_PX:
+                best, options = cand, list(FULL_LATTICE_2D_OPTIONS)
+            else:
+                r = min(errors, key=lambda k: errors[k]["max_px"])
+                self._extra_options = list(FULL_LATTICE_OPTIONS)
+                err = self._measure(self._build(r, image=False), r)
+                if err["max_px"] <= REFINE_TOLERANCE_PX:
+                    best, options = (r, err), list(FULL_LATTICE_OPTIONS)
             self._extra_options = []
         if best is None:
             best, options = self._auto_steps(), []
@@ -651,15 +665,17 @@ class Undistorter:
         self._extra_options = list(hit[1])
         return None if hit[0] is None else dict(hit[0])
 
-    def _auto_steps(self):
-        """(refine, mapping error): the fewest steps within REFINE_TOLERANCE_PX, else MAX_REFINE's."""
-        best = None
+    def _auto_steps(self, keep: bool = False):
+        """(refine, mapping error): the fewest steps within REFINE_TOLERANCE_PX, else MAX_REFINE's;
+        with ``keep`` also every measured step count's error, ``{refine: error}``."""
+        best, errors = None, {}
         for r in range(MAX_REFINE + 1):
             err = self._measure(self._build(r, image=False), r)
             best = (r, err)
+            errors[r] = err
             if err["max_px"] <= REFINE_TOLERANCE_PX:
                 break
-        return best
+        return (best, errors) if keep else best
 
     def _measure(self, program, refine: int) -> dict:
         """Kernel source positions of ``program`` vs the exact float64 inverse."""

@@ -132,9 +132,11 @@ from unbend.calib import wide_compare as W  # noqa: E402
 WIDE = ("donkey_wide", "ricoh_fisheye", "boofcv_fisheye")
 #: held-out straightness of unbend's default (--model auto) over the best OpenCV model (5-coef,
 #: rational, thin prism, 14-coef, fisheye), measured when written (CLI-default refined corners,
-#: OpenCV 5.1): donkey 0.0814 / 0.0899 (fisheye), ricoh 0.4870 / 0.6512 (rational), boofcv
-#: 0.3777 / 1.1845 (thin prism); cv2.fisheye.calibrate does not start on the two 180-degree sets.
-WIDE_RATIO = {"donkey_wide": 0.95, "ricoh_fisheye": 0.85, "boofcv_fisheye": 0.5}
+#: OpenCV 5.1, corners refined with per-corner windows): donkey 0.0792 / 0.0882 (fisheye; ratio
+#: 0.898), ricoh 0.4251 / 0.6177 (rational; 0.688), boofcv 0.3397 / 1.1759 (thin prism; 0.289);
+#: cv2.fisheye.calibrate does not start on the two 180-degree sets.  The bounds leave room for
+#: another OpenCV build's figures.
+WIDE_RATIO = {"donkey_wide": 0.92, "ricoh_fisheye": 0.75, "boofcv_fisheye": 0.35}
 
 
 @pytest.fixture(scope="module")

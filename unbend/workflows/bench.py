@@ -528,9 +528,16 @@ def kernel_ops_per_pixel(und) -> dict:
         if gain_lattice:
             closed = row_poly                           # per pixel: the inverse without its gain
         if "lattice_full" in und.features:
-            # the whole displacement on the lattice: per pixel only the picks and lerps
-            newton = (closed + und.refine * _newton_ops(len(fwd.radial), len(fwd.tangential),
-                                                        fwd.gain.kind) + 2) * 16 / 64 + 2 * 5
+            # the whole displacement on the lattice: per pixel only the picks and lerps; with
+            # lattice rows, 2 lattice rows per LATTICE_ROWS pixel rows and a blend (2 ops per
+            # lattice value, 32 values per row of an item: 1 op per pixel)
+            at = (closed + und.refine * _newton_ops(len(fwd.radial), len(fwd.tangential),
+                                                    fwd.gain.kind) + 2)
+            if "lattice_rows" in und.features:
+                from ..host.engine import LATTICE_ROWS
+                newton = at * 2 * 16 / (64 * LATTICE_ROWS) + 1 + 2 * 5
+            else:
+                newton = at * 16 / 64 + 2 * 5
             closed = 0
     coords = int(round(closed + newton + 2 + (2 if und.scale != 1.0 else 0)))   # LEN * d (+ ax * SM1)
     sample = 11                                         # interior test (4 compares, 3 ands, converts)

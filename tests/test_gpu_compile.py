@@ -165,7 +165,8 @@ _PROBE = """
 #define UNBEND_STR(x) UNBEND_STR2(x)
 #pragma message("unbend-features=" UNBEND_STR(FEATURE_ROW_WINDOWS | FEATURE_WIDE_SAMPLER | \
     FEATURE_WIDE_COORDS | FEATURE_FAST_RECIP | FEATURE_LATTICE | FEATURE_ROW_POLY | \
-    FEATURE_NEWTON_WRITTEN_OUT | FEATURE_FLOOR_PS | FEATURE_INTERIOR_ROUND))
+    FEATURE_NEWTON_WRITTEN_OUT | FEATURE_FLOOR_PS | FEATURE_INTERIOR_ROUND | \
+    FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS))
 """
 
 _index = None
@@ -267,3 +268,29 @@ def test_x86_addons_compile_for_each_level(level):
                     if label == "brown" and refine and ppw == 64:
                         assert "lattice" in features, key
     assert not bad, f"{len(bad)} CPU variants fail to compile for {level}: {bad}"
+
+
+@pytest.mark.parametrize("level", ["x86-64-v3", "x86-64-v4"])
+def test_coordinate_lattices_compile_for_each_level(level):
+    """The full and two-dimensional coordinate lattices (-DLATTICE_FULL,
+    -DLATTICE_ROWS; PPW 64) for every model shape, uint8 grey and RGBA, for
+    AVX2 (CW 8) and AVX-512 (CW 16, which this machine may not have): no
+    errors, and the features kernel reports the lattice the options ask for."""
+    target = ["-target", "x86_64-unknown-linux-gnu", f"-march={level}", "-cl-std=CL1.2"]
+    src = undistort_source(addons=True)
+    vw, ppw, addons = engine_mod.kernel_layout(True, LAYOUT_WIDTHS[0])
+    assert ppw == 64
+    bad = {}
+    for label, cal, refine in MODELS:
+        base = UndistortPlan(cal, refine=refine)
+        for extra in (engine_mod.FULL_LATTICE_OPTIONS, engine_mod.FULL_LATTICE_2D_OPTIONS):
+            for ch in (1, 4):
+                key = f"{label} r{refine} c{ch} {' '.join(extra)}"
+                opts = base.with_format(ch, np.dtype(np.uint8)).build_options(refine, vw, ppw)
+                errors, features = compile_check(src, target, opts + list(extra))
+                if errors:
+                    bad[key] = errors[:3]
+                    continue
+                assert "lattice_full" in features and "lattice" in features, (key, features)
+                assert ("lattice_rows" in features) == (len(extra) == 2), (key, features)
+    assert not bad, f"{len(bad)} lattice variants fail to compile for {level}: {bad}"

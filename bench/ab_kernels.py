@@ -7,8 +7,8 @@ Method
   ``git archive <commit> unbend/kernels | tar -x -C /tmp/old``, then
   ``--old /tmp/old/unbend/kernels``).  An ``Undistorter`` is built from each
   (the host joins the files of that folder), for each lens of ``unbend
-  bench --lenses`` (``--lenses``, default bench; refine 1 for ``bench``,
-  2 otherwise) and case (``--cases``), on one profiling queue.
+  bench --lenses`` (``--lenses``, default bench; ``--refine``: 1 for ``bench``,
+  2 otherwise, auto for the imported OpenCV models, or as given) and case (``--cases``), on one profiling queue.
 * Bit identity: both engines on one noise frame (the full value range), the
   bytes compared; ``--border`` constant or replicate.
 * Timed, interleaved: each round runs old, new (the order alternating) and
@@ -68,6 +68,9 @@ def main(argv=None) -> None:
     ap.add_argument("--size", default="1920x1080")
     ap.add_argument("--rounds", type=int, default=31)
     ap.add_argument("--border", default="constant", choices=("constant", "replicate"))
+    ap.add_argument("--refine", default="suite",
+                    help="'suite' (1 for bench, 2 otherwise, auto for imported OpenCV models), "
+                         "'auto', or a number of Newton steps")
     ap.add_argument("--check-only", action="store_true", help="bit identity only, no timing")
     a = ap.parse_args(argv)
     w, h = (int(v) for v in a.size.split("x"))
@@ -75,7 +78,10 @@ def main(argv=None) -> None:
     rng = np.random.default_rng(1)
     for lens in a.lenses.split(","):
         cal = suite_calibration(lens, (w, h))
-        refine = 1 if lens == "bench" else 2
+        if a.refine == "suite":
+            refine = ("auto" if lens.startswith("opencv") else 1 if lens == "bench" else 2)
+        else:
+            refine = a.refine if a.refine == "auto" else int(a.refine)
         for case in a.cases.split(","):
             channels, dtype = CASES[case]
 

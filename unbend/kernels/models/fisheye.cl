@@ -142,14 +142,14 @@ INLINE void inverse_displacement(const cf x, const float y, cf *dx, cf *dy)
     const float m[6] = {FINV_M1, FINV_M2, FINV_M3, FINV_M4, FINV_M5, FINV_M6};
     const cf r2 = x * x + y * y;
 #if FISH_FAMILY == 0
-    const cf w = sqrt(r2) * FINV_W;
+    const cf w = SQRT_CF(r2) * FINV_W;
     const cf t = atan2_poly(w, (cf)(1.0f));   /* atan(w), w >= 0, inline (models/gain.cl) */
     const ci nz = w > 0.0f;
     cf ratio = nz ? t / (nz ? w : 1.0f) : 1.0f;
     const cf t2 = t * t;
 #else
     const cf v2 = r2 * (FINV_W * FINV_W);
-    cf ratio = 2.0f / (1.0f + sqrt(1.0f - (4.0f * FINV_BASE) * v2));
+    cf ratio = 2.0f / (1.0f + SQRT_CF(1.0f - (4.0f * FINV_BASE) * v2));
     const cf t2 = v2;
 #endif
 #if FINV_NM > 0
@@ -183,7 +183,7 @@ INLINE void forward_terms(const cf X, const cf Y, cf *exp, cf *eyp,
     const cf Pm1 = u * poly;                    /* P - 1 (or D - 1) */
 #if FISH_FAMILY == 0
     const cf P = 1.0f + Pm1;
-    const cf th = sqrt(u) * P;
+    const cf th = SQRT_CF(u) * P;
     const cf t2 = th * th;
     const ci small = th < 0.3f;
     /* T - 1 = tan(th)/th - 1 and h = (th sec^2 th - tan th) / th^3, series below 0.3 */

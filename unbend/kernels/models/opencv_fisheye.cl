@@ -102,7 +102,7 @@ INLINE void source_offset_f(const cf fu, const int v, cf *bx, cf *by)
     const cf Y = fu * FE_H3 + (fv * FE_H4 + FE_H5);
     const cf Wr = fu * FE_H6 + (fv * FE_H7 + FE_H8);
     /* with rho = |(X, Y)|: r = rho / W, and x s = (X / W) (td / r) = X td / rho */
-    const cf rho = sqrt(X * X + Y * Y);
+    const cf rho = SQRT_CF(X * X + Y * Y);
     const cf t = fe_atan_ratio(rho, Wr);
     const cf t2 = t * t;
     const cf td = t * (1.0f + t2 * (FE_K1 + t2 * (FE_K2 + t2 * (FE_K3 + t2 * FE_K4))));

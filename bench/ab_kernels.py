@@ -30,6 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+import unbend.host.engine as engine_mod
 import unbend.host.source as source
 from unbend.host.context import get_queue
 from unbend.host.engine import Undistorter
@@ -40,17 +41,25 @@ CASES = {"gray8": (1, np.uint8), "rgb8": (3, np.uint8), "rgba8": (4, np.uint8),
          "rgbaf32": (4, np.float32)}
 
 
-def _with_kernels(folder, make):
-    """``make()`` with the program source joined from ``folder`` (None: the package's)."""
-    real = source.read_kernel_file
+def _with_kernels(folder, make, blocks=None):
+    """``make()`` with the program source joined from ``folder`` (None: the package's)
+    and, with ``blocks``, the two-dimensional lattice's -DLATTICE_BLOCKS set to it."""
+    real, real_2d = source.read_kernel_file, engine_mod.FULL_LATTICE_2D_OPTIONS
     source._texts.clear()
     source._joined.clear()
+    engine_mod._auto_cache.clear()
     if folder is not None:
         source.read_kernel_file = lambda name: (Path(folder) / name).read_text(encoding="utf-8")
+    if blocks is not None:
+        engine_mod.FULL_LATTICE_2D_OPTIONS = tuple(
+            o for o in real_2d if not o.startswith("-DLATTICE_BLOCKS=")) + (
+            f"-DLATTICE_BLOCKS={blocks}",)
     try:
         return make()
     finally:
         source.read_kernel_file = real
+        engine_mod.FULL_LATTICE_2D_OPTIONS = real_2d
+        engine_mod._auto_cache.clear()
         source._texts.clear()
         source._joined.clear()
 
@@ -71,6 +80,9 @@ def main(argv=None) -> None:
     ap.add_argument("--refine", default="suite",
                     help="'suite' (1 for bench, 2 otherwise, auto for imported OpenCV models), "
                          "'auto', or a number of Newton steps")
+    ap.add_argument("--old-blocks", type=int, default=None,
+                    help="-DLATTICE_BLOCKS of A's two-dimensional lattice (default: the engine's)")
+    ap.add_argument("--new-blocks", type=int, default=None, help="the same for B")
     ap.add_argument("--check-only", action="store_true", help="bit identity only, no timing")
     a = ap.parse_args(argv)
     w, h = (int(v) for v in a.size.split("x"))
@@ -88,7 +100,8 @@ def main(argv=None) -> None:
             def make():
                 return Undistorter(cal, channels=channels, dtype=dtype, device=queue,
                                    refine=refine, border=a.border)
-            old, new = _with_kernels(a.old, make), _with_kernels(a.new, make)
+            old = _with_kernels(a.old, make, a.old_blocks)
+            new = _with_kernels(a.new, make, a.new_blocks)
             shape = (h, w) if channels == 1 else (h, w, channels)
             img = (rng.random(shape, dtype=np.float32) if dtype == np.float32 else
                    rng.integers(0, np.iinfo(dtype).max, shape, endpoint=True, dtype=dtype))

@@ -897,9 +897,9 @@ def _twin_positions(u: Undistorter, refine: int, rows: int = 1):
     return lattice_maps(source_at, u.size, u.pixels_per_item, rows=rows)
 
 
-@pytest.mark.parametrize("rows", [1, 4])
+@pytest.mark.parametrize("rows, blocks", [(1, 1), (4, 1), (4, 3)])
 @pytest.mark.parametrize("lens", ["bench", "wide-conic", "kannala-brandt"])
-def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens, rows):
+def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens, rows, blocks):
     """-DLATTICE_FULL: the whole source position (the closed form and the
     Newton steps) at the 16 lattice points of each 64-pixel work item,
     interpolated linearly to its pixels.  Its maps equal the float64 twin
@@ -908,7 +908,10 @@ def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens, rows):
     of the float64 bilinear at the twin's positions, and its positions are
     within refine='auto''s 0.01 px of the exact inverse.  With -DLATTICE_ROWS=4
     the lattice runs on every 4th row and is blended between rows (the twin
-    with rows=4; 190 rows: the last item's rows are clamped to the frame)."""
+    with rows=4; 190 rows: the last item's rows are clamped to the frame); with
+    -DLATTICE_BLOCKS=3 a work item does three such blocks, each taking its top
+    lattice from the one before (the same twin: the same values; 190 rows: the
+    last item stops after its first block)."""
     from unbend.workflows.bench_lenses import suite_calibration
 
     size = (1024, 190)
@@ -920,12 +923,13 @@ def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens, rows):
         real = engine_mod.get_program
         with monkeypatch.context() as m:
             m.setattr(engine_mod, "get_program", lambda ctx, src, opts=(): real(
-                ctx, src, list(opts) + ["-DLATTICE_FULL=1", f"-DLATTICE_ROWS={rows}"]))
-            m.setattr(Undistorter, "_rows_per_item", lambda self: rows)
+                ctx, src, list(opts) + ["-DLATTICE_FULL=1", f"-DLATTICE_ROWS={rows}",
+                                        f"-DLATTICE_BLOCKS={blocks}"]))
+            m.setattr(Undistorter, "_rows_per_item", lambda self: rows * blocks)
             u = Undistorter(cal, refine=refine, device=device)
             u(textured((size[1], size[0]), np.uint8))      # builds the image kernel here
         require_feature(u, "lattice_rows")
-        u._rows_per_item = lambda: rows
+        u._rows_per_item = lambda: rows * blocks
     require_feature(u, "lattice_full")
     tx, ty = _twin_positions(u, refine, rows)
     _close_maps(u.maps(), (tx, ty), 2e-4)

@@ -292,5 +292,5 @@ def test_coordinate_lattices_compile_for_each_level(level):
                     bad[key] = errors[:3]
                     continue
                 assert "lattice_full" in features and "lattice" in features, (key, features)
-                assert ("lattice_rows" in features) == (len(extra) == 2), (key, features)
+                assert ("lattice_rows" in features) == (len(extra) > 1), (key, features)
     assert not bad, f"{len(bad)} lattice variants fail to compile for {level}: {bad}"

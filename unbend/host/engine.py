@@ -81,7 +81,12 @@ FULL_LATTICE_OPTIONS = ("-DLATTICE_FULL=1",)
 #: rows per work item of the two-dimensional full lattice, tried first: the lattice on
 #: every LATTICE_ROWS-th row, blended between (kernels/lattice.cl, -DLATTICE_ROWS)
 LATTICE_ROWS = 4
-FULL_LATTICE_2D_OPTIONS = FULL_LATTICE_OPTIONS + (f"-DLATTICE_ROWS={LATTICE_ROWS}",)
+#: blocks of LATTICE_ROWS rows per work item, one below the other: each block's top
+#: lattice row is the one before's bottom, so the model runs on B + 1 lattice rows per
+#: B blocks instead of 2 B (the same values: -DLATTICE_BLOCKS, kernels/entry.cl)
+LATTICE_BLOCKS = 4
+FULL_LATTICE_2D_OPTIONS = FULL_LATTICE_OPTIONS + (f"-DLATTICE_ROWS={LATTICE_ROWS}",
+                                                  f"-DLATTICE_BLOCKS={LATTICE_BLOCKS}")
 #: the same for OpenCV calibrations, with a tolerance that keeps uint8 outputs within
 #: 1 LSB of the float64 bilinear at OpenCV's own map: a position error e moves a
 #: bilinear uint8 sample by at most 255 (|ex| + |ey|) <= 255 sqrt(2) e, under 0.9 LSB
@@ -751,11 +756,15 @@ class Undistorter:
         return cached
 
     def _rows_per_item(self) -> int:
-        """Rows per work item of the current build options (-DLATTICE_ROWS), else 1."""
+        """Rows per work item of the current build options (-DLATTICE_ROWS times
+        -DLATTICE_BLOCKS), else 1."""
+        rows = blocks = 1
         for o in self._extra_options:
             if o.startswith("-DLATTICE_ROWS="):
-                return int(o.split("=", 1)[1])
-        return 1
+                rows = int(o.split("=", 1)[1])
+            elif o.startswith("-DLATTICE_BLOCKS="):
+                blocks = int(o.split("=", 1)[1])
+        return rows * blocks if rows > 1 else 1
 
     def _compute_launch_size(self, knl=None):
         w, h = self.size
@@ -767,7 +776,9 @@ class Undistorter:
             # the widest work-group up to twice LOCAL_SIZE's that pads the row
             # least (1920 px at 64 per item: 30 items, one group of 30, not 32)
             lx = min(range(1, min(2 * lx, gx) + 1), key=lambda n: (-(-gx // n) * n - gx, -n))
-            ly = min(ly, h)
+            # as many rows of pixels per work-group with several rows per item (each
+            # work-group one unit the pthread device hands out)
+            ly = min(max(1, ly // self._rows_per_item()), h)
         else:
             # from the device and the kernel: SIMD-wide rows, as many as fit
             cl = self._cl

@@ -9,13 +9,17 @@
  * work-groups) redo the last pixels of the row / the last row and store the
  * same values: no branches. */
 #ifdef LATTICE_2D
-/* LATTICE_ROWS rows per work item (lattice.cl): the item's first row vt (vtc:
- * clamped to the frame) and the next item's vb carry the lattice; v is set per
- * row in COORDINATE_GROUPS */
+/* LATTICE_BLOCKS blocks of LATTICE_ROWS rows per work item (lattice.cl): the
+ * block's first row vt (vtc: clamped to the frame) and the next block's vb
+ * carry the lattice; v is set per row in COORDINATE_GROUPS, and vt, vtc, vb
+ * per block */
+#ifndef LATTICE_BLOCKS
+#define LATTICE_BLOCKS 1
+#endif
 #define ROW_AND_COLUMNS                                         \
-    const int vt = (int)get_global_id(1) * LATTICE_ROWS;        \
-    const int vtc = vt < H ? vt : H - 1;                        \
-    const int vb = vt + LATTICE_ROWS < H - 1 ? vt + LATTICE_ROWS : H - 1; \
+    int vt = (int)get_global_id(1) * (LATTICE_ROWS * LATTICE_BLOCKS); \
+    int vtc = vt < H ? vt : H - 1;                              \
+    int vb = vt + LATTICE_ROWS < H - 1 ? vt + LATTICE_ROWS : H - 1; \
     const int ub0 = (int)get_global_id(0) * PPW;                \
     const int ub = ub0 > W - PPW ? W - PPW : ub0
 #else
@@ -68,13 +72,23 @@
 /* The work item's PPW pixels, CW at a time: their source offsets (bx, by)
  * (per pixel, or with the Newton lattice), then PER_GROUP(u, ug, bx, by). */
 #ifdef LATTICE_2D
+/* block after block: the next block's top lattice is this block's bottom one
+ * (the same row, vtc = vb), so only its bottom is computed (LATTICE_NEXT2) */
 #define COORDINATE_GROUPS(PER_GROUP)                                                         \
     LATTICE_DECL2                                                                            \
-    for (int r_ = 0; r_ < LATTICE_ROWS; ++r_) {                                              \
-        const int v = vt + r_ < H ? vt + r_ : H - 1;                                         \
-        const float tr = vb > vtc ? (float)(v - vtc) / (float)(vb - vtc) : 0.0f;             \
-        LATTICE_ROW_DECL                                                                     \
-        FOR_GROUPS(PER_GROUP##_LAT)                                                          \
+    for (int b_ = 0;;) {                                                                     \
+        for (int r_ = 0; r_ < LATTICE_ROWS; ++r_) {                                          \
+            const int v = vt + r_ < H ? vt + r_ : H - 1;                                     \
+            const float tr = vb > vtc ? (float)(v - vtc) / (float)(vb - vtc) : 0.0f;         \
+            LATTICE_ROW_DECL                                                                 \
+            FOR_GROUPS(PER_GROUP##_LAT)                                                      \
+        }                                                                                    \
+        if (++b_ == LATTICE_BLOCKS || vt + LATTICE_ROWS >= H)                                \
+            break;                                                                           \
+        vt += LATTICE_ROWS;                                                                  \
+        vtc = vt;                                                                            \
+        vb = vt + LATTICE_ROWS < H - 1 ? vt + LATTICE_ROWS : H - 1;                          \
+        LATTICE_NEXT2                                                                        \
     }
 #elif defined(LATTICE)
 #define COORDINATE_GROUPS(PER_GROUP)                                                         \

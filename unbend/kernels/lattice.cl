@@ -88,6 +88,13 @@
     const float ayt = (float)(vtc - CYI) - CYF, ayb = (float)(vb - CYI) - CYF;             \
     LAT_CHUNKS(LATTICE_CHUNK_T) LAT_CHUNKS(LATTICE_CHUNK_B)
 #define LATTICE_ROW_DECL const float ay = (float)(v - CYI) - CYF; LAT_CHUNKS(LATTICE_ROW)
+#define LATTICE_NEXT_B(n) LAT_FULL_AT(n, aybn, lxb##n, lyb##n)
+#define LATTICE_NEXT2                                                                      \
+    {                                                                                      \
+        LAT_CHUNKS(LATTICE_SHIFT)                                                          \
+        const float aybn = (float)(vb - CYI) - CYF;                                        \
+        LAT_CHUNKS(LATTICE_NEXT_B)                                                         \
+    }
 #endif
 #elif !defined(NEWTON_MODEL) && defined(SOURCE_OFFSET_F) && defined(LATTICE_FULL) && \
     PPW == 64 && VW == 8 && (CW == 8 || CW == 16) && !defined(NO_LATTICE)
@@ -112,6 +119,8 @@
 #define LATTICE_CHUNK_B(n) cf lxb##n, lyb##n; source_offset_f((float)ub + LAT_POS##n, vb, &lxb##n, &lyb##n);
 #define LATTICE_DECL2 LAT_CHUNKS(LATTICE_CHUNK_T) LAT_CHUNKS(LATTICE_CHUNK_B)
 #define LATTICE_ROW_DECL LAT_CHUNKS(LATTICE_ROW)
+#define LATTICE_NEXT_B(n) source_offset_f((float)ub + LAT_POS##n, vb, &lxb##n, &lyb##n);
+#define LATTICE_NEXT2 { LAT_CHUNKS(LATTICE_SHIFT) LAT_CHUNKS(LATTICE_NEXT_B) }
 #endif
 #endif
 
@@ -126,6 +135,11 @@
 #if defined(LATTICE) && defined(LATTICE_FULL) && defined(LATTICE_ROWS) && LATTICE_ROWS > 1 && \
     defined(LATTICE_DECL2)
 #define LATTICE_2D 1
+/* LATTICE_BLOCKS = B (default 1): a work item does B such blocks one below the
+ * other; each block's top lattice is the one before's bottom (the same row:
+ * the values are those of B separate items), so the model runs at 16 (B + 1)
+ * points per 64 R B pixels.  LATTICE_SHIFT(n): chunk n's bottom becomes the top */
+#define LATTICE_SHIFT(n) lxt##n = lxb##n; lyt##n = lyb##n;
 #define LATTICE_ROW(n)                                                                     \
     const cf lx##n = lxt##n + tr * (lxb##n - lxt##n), ly##n = lyt##n + tr * (lyb##n - lyt##n);
 #endif

@@ -253,7 +253,7 @@ def test_x86_addons_compile_for_each_level(level):
                         continue
                     u8 = dt == np.dtype(np.uint8)
                     want = set()
-                    if u8 or (ch == 1 and (dt == np.dtype(np.uint16) or avx512)):
+                    if u8 or ch == 1:      # float32 grey: vpermi2ps, or AVX2 vpermps
                         want.add("row_windows")
                     if avx512 and ppw >= 16 and (ch == 1 or u8):
                         want.add("wide_sampler")

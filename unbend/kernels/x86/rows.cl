@@ -21,6 +21,15 @@
  *       the interleaved store of the converted channels
  */
 
+/* PERM2_PS(lo, i, hi): lane i (0..15) of the 16 floats lo | hi for each of 8
+ * lanes: one vpermi2ps (AVX-512VL), or on AVX2 a vpermps of each half (which
+ * reads the index's low 3 bits) and a blend on i > 7 */
+#if defined(ROW_VPERMI2)
+#define PERM2_PS(lo, i, hi) __builtin_ia32_vpermi2varps256((lo), (i), (hi))
+#elif defined(ROW_VPERM2)
+#define PERM2_PS(lo, i, hi) ((i) > 7 ? __builtin_ia32_permvarsf256((hi), (i))                \
+                                     : __builtin_ia32_permvarsf256((lo), (i)))
+#endif
 #ifdef ROW_PSHUFB
 typedef struct __attribute__((packed)) { uchar16 v; } u128_unaligned;
 #define W16AT(p) (((__global const u128_unaligned *)(p))->v)       /* unaligned 16 bytes */
@@ -108,11 +117,11 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
     return 1;
 }
 #define SAMPLER_TAPS_C1 x86_taps_c1
-#elif DTYPE == 2 && CHANNELS == 1 && defined(ROW_VPERMI2)
-/* float32 grey, AVX-512VL: 16 floats (two 32-byte loads) of each of three
- * rows from the first lane's pixel, every lane's pair within 14 pixels of
- * it; tap a and tap b of the 8 lanes are one two-source permute each
- * (vpermi2ps) per row. */
+#elif DTYPE == 2 && CHANNELS == 1 && (defined(ROW_VPERMI2) || defined(ROW_VPERM2))
+/* float32 grey, AVX-512VL or AVX2: 16 floats (two 32-byte loads) of each of
+ * three rows from the first lane's pixel, every lane's pair within 14 pixels
+ * of it; tap a and tap b of the 8 lanes are one two-source permute each
+ * (PERM2_PS: vpermi2ps, or two vpermps and a blend) per row. */
 INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const int H,
                        const int interior, const vi cx, const vi y0,
                        vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
@@ -125,16 +134,16 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
     __global const float *row = src + wylo * W + wxlo;
     const vi o1 = wo + 1;
 #define ROWF(n, p) const float8 wl##n = F8AT(p), wh##n = F8AT((p) + 8);                        \
-    const float8 ta##n = __builtin_ia32_vpermi2varps256(wl##n, wo, wh##n);                     \
-    const float8 tb##n = __builtin_ia32_vpermi2varps256(wl##n, o1, wh##n);
+    const float8 ta##n = PERM2_PS(wl##n, wo, wh##n);                                           \
+    const float8 tb##n = PERM2_PS(wl##n, o1, wh##n);
     ROWF(0, row) ROWF(1, row + W) ROWF(2, row + 2 * W)
 #undef ROWF
 #undef F8AT
     const vi down = wdy != 0;
-    *A0_0 = select(ta0, ta1, down);
-    *B0_0 = select(tb0, tb1, down);
-    *A1_0 = select(ta1, ta2, down);
-    *B1_0 = select(tb1, tb2, down);
+    *A0_0 = down ? ta1 : ta0;
+    *B0_0 = down ? tb1 : tb0;
+    *A1_0 = down ? ta2 : ta1;
+    *B1_0 = down ? tb2 : tb1;
     return 1;
 }
 #define SAMPLER_TAPS_C1 x86_taps_c1

@@ -4,7 +4,8 @@
  * (__SSSE3__, __AVX__, __AVX512*__) and builtins: on any other target this
  * file defines nothing.  It sets the hooks of lanes.cl (CW, RCP_ESTIMATE, SQRT_PS)
  * and says which x86 fast paths the later add-on files compile:
- *   ROW_PSHUFB, ROW_VPERMI2  the row windows of the 8-lane sampler (x86/rows.cl)
+ *   ROW_PSHUFB, ROW_VPERMI2, ROW_VPERM2
+ *                            the row windows of the 8-lane sampler (x86/rows.cl)
  *   WIDE_SAMPLER             the 16-lane sampler (x86/sample16.cl)
  * (both for the bilinear sampler, INTERP 0, only)
  * Tested switches (tests/test_engine.py builds each): -DNO_WIDE_COORDS,
@@ -78,7 +79,8 @@
 #endif
 #endif
 
-/* the row windows (x86/rows.cl): SSSE3 pshufb, AVX-512VL vpermi2 */
+/* the row windows (x86/rows.cl): SSSE3 pshufb; AVX-512VL vpermi2 (a two-source
+ * permute), else AVX2 vpermps (two one-source permutes and a blend: float32 grey) */
 #if INTERP == 0 && VW == 8 && defined(__ENDIAN_LITTLE__) && defined(__has_builtin) && \
     !defined(NO_ROW_WINDOWS)
 #if defined(__SSSE3__)
@@ -89,6 +91,10 @@
 #if defined(__AVX512VL__)
 #if __has_builtin(__builtin_ia32_vpermi2varps256) && __has_builtin(__builtin_ia32_vpermi2vard256)
 #define ROW_VPERMI2 1
+#endif
+#elif defined(__AVX2__) && !defined(NO_ROW_VPERM2)
+#if __has_builtin(__builtin_ia32_permvarsf256)
+#define ROW_VPERM2 1
 #endif
 #endif
 #endif

@@ -883,7 +883,7 @@ def test_newton_lattice_matches_per_pixel_newton(device, monkeypatch):
     assert small.pixels_per_item == 16
 
 
-def _twin_positions(u: Undistorter, refine: int, rows: int = 1):
+def _twin_positions(u: Undistorter, refine: int, rows: int = 1, points: int = 16):
     """reference.lattice_maps of the float64 closed form + ``refine`` Newton steps."""
     from unbend.calib.reference import lattice_maps
 
@@ -894,12 +894,13 @@ def _twin_positions(u: Undistorter, refine: int, rows: int = 1):
         x, y = u.inverse.apply(px, py)
         return refine_newton(u.forward, px, py, x, y, refine)
 
-    return lattice_maps(source_at, u.size, u.pixels_per_item, rows=rows)
+    return lattice_maps(source_at, u.size, u.pixels_per_item, points=points, rows=rows)
 
 
-@pytest.mark.parametrize("rows, blocks", [(1, 1), (4, 1), (4, 3)])
+@pytest.mark.parametrize("rows, blocks, points", [(1, 1, 16), (4, 1, 16), (4, 3, 16),
+                                                  (1, 1, 32), (2, 8, 32)])
 @pytest.mark.parametrize("lens", ["bench", "wide-conic", "kannala-brandt"])
-def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens, rows, blocks):
+def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens, rows, blocks, points):
     """-DLATTICE_FULL: the whole source position (the closed form and the
     Newton steps) at the 16 lattice points of each 64-pixel work item,
     interpolated linearly to its pixels.  Its maps equal the float64 twin
@@ -911,27 +912,33 @@ def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens, rows, 
     with rows=4; 190 rows: the last item's rows are clamped to the frame); with
     -DLATTICE_BLOCKS=3 a work item does three such blocks, each taking its top
     lattice from the one before (the same twin: the same values; 190 rows: the
-    last item stops after its first block)."""
+    last item stops after its first block).  -DLATTICE_POINTS=32: the dense
+    lattice, 32 points per item (the twin with points=32), on every row and on
+    every second row."""
     from unbend.workflows.bench_lenses import suite_calibration
 
     size = (1024, 190)
     cal = suite_calibration(lens, size)
     refine = 1 if lens != "wide-conic" else 2
-    if rows == 1:
+    dense = [f"-DLATTICE_POINTS={points}"] if points != 16 else []
+    if rows == 1 and not dense:
         u = _built_with(monkeypatch, "-DLATTICE_FULL=1", cal, refine=refine, device=device)
     else:
         real = engine_mod.get_program
+        layout = [f"-DLATTICE_ROWS={rows}", f"-DLATTICE_BLOCKS={blocks}"] if rows > 1 else []
         with monkeypatch.context() as m:
             m.setattr(engine_mod, "get_program", lambda ctx, src, opts=(): real(
-                ctx, src, list(opts) + ["-DLATTICE_FULL=1", f"-DLATTICE_ROWS={rows}",
-                                        f"-DLATTICE_BLOCKS={blocks}"]))
+                ctx, src, list(opts) + ["-DLATTICE_FULL=1"] + dense + layout))
             m.setattr(Undistorter, "_rows_per_item", lambda self: rows * blocks)
             u = Undistorter(cal, refine=refine, device=device)
             u(textured((size[1], size[0]), np.uint8))      # builds the image kernel here
-        require_feature(u, "lattice_rows")
+        if rows > 1:
+            require_feature(u, "lattice_rows")
         u._rows_per_item = lambda: rows * blocks
     require_feature(u, "lattice_full")
-    tx, ty = _twin_positions(u, refine, rows)
+    if dense:
+        require_feature(u, "lattice_dense")
+    tx, ty = _twin_positions(u, refine, rows, points)
     _close_maps(u.maps(), (tx, ty), 2e-4)
     img = textured((size[1], size[0]), np.uint8, seed=6)
     ref = to_dtype(remap_bilinear(img, tx, ty, u.border, u.border_value), np.uint8)

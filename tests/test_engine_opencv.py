@@ -271,14 +271,15 @@ def test_opencv_defines_switch_steps_by_coefficients():
 
 def test_direct_lattice_for_a_mild_opencv_model(device):
     """refine='auto' on a CPU frame a whole number of 64-pixel items wide tries
-    OpenCV's source positions on the lattice (16 points per 64-pixel work item,
-    interpolated; kernels/lattice.cl) and keeps them only where the measured
+    OpenCV's source positions on the lattice (16 or 32 points per 64-pixel work
+    item, interpolated; kernels/lattice.cl) and keeps them only where the measured
     worst case is within 2.5e-3 px (uint8 outputs then stay within 1 LSB of the
     float64 bilinear at OpenCV's own map).  A mild 5-coefficient lens at
     1024x192: the maps equal the float64 twin (reference.lattice_maps of
     OpenCVModel.distort; on every 4th row, blended between, where the
     two-dimensional lattice was taken) within float32 rounding, and the uint8
-    output is within 1 LSB of remap_bilinear at OpenCVModel.maps."""
+    output is within 1 LSB of remap_bilinear at OpenCVModel.maps.  A lens that
+    misses the tolerance on every lattice runs per pixel, as exact."""
     from unbend.calib.reference import lattice_maps
 
     size = (1024, 192)
@@ -289,8 +290,12 @@ def test_direct_lattice_for_a_mild_opencv_model(device):
         pytest.skip("the lattice is for CPU devices")
     assert "lattice_full" in u.features
     assert u.mapping_error["max_px"] <= engine_mod.DIRECT_LATTICE_TOLERANCE_PX
-    rows = engine_mod.LATTICE_ROWS if "lattice_rows" in u.features else 1
-    tx, ty = lattice_maps(m.distort, size, rows=rows)
+    opts = {o.split("=")[0]: int(o.split("=")[1]) for o in u._extra_options}
+    rows = opts.get("-DLATTICE_ROWS", 1)
+    points = opts.get("-DLATTICE_POINTS", 16)
+    assert ("lattice_rows" in u.features) == (rows > 1)
+    assert ("lattice_dense" in u.features) == (points == 32)
+    tx, ty = lattice_maps(m.distort, size, points=points, rows=rows)
     mx, my = u.maps()
     assert max(np.abs(mx - tx).max(), np.abs(my - ty).max()) <= 2e-4
     rng = np.random.default_rng(8)
@@ -298,10 +303,11 @@ def test_direct_lattice_for_a_mild_opencv_model(device):
     ox, oy = m.maps(size)
     ref = to_dtype(remap_bilinear(img, ox, oy, u.border, u.border_value), np.uint8)
     assert np.abs(u(img).astype(int) - ref.astype(int)).max() <= 1
-    # the suite's strong rational lens misses the tolerance on the lattice: per pixel
+    # the suite's 180-degree OpenCV fisheye at 512x384 misses the tolerance on
+    # every lattice, the dense one on every row too (2.7e-3 px in float64): per pixel
     from unbend.workflows.bench_lenses import suite_calibration
-    big = (1280, 960)
-    cal = suite_calibration("opencv-rational", big)
+    big = (512, 384)
+    cal = suite_calibration("opencv-fisheye", big)
     strong = Undistorter(cal, channels=1, dtype=np.uint8, device=device)
     assert "lattice_full" not in strong.features
     # after the lattice trials the engine runs (and launches) the per-pixel kernel

@@ -166,7 +166,7 @@ _PROBE = """
 #pragma message("unbend-features=" UNBEND_STR(FEATURE_ROW_WINDOWS | FEATURE_WIDE_SAMPLER | \
     FEATURE_WIDE_COORDS | FEATURE_FAST_RECIP | FEATURE_LATTICE | FEATURE_ROW_POLY | \
     FEATURE_NEWTON_WRITTEN_OUT | FEATURE_FLOOR_PS | FEATURE_INTERIOR_ROUND | \
-    FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS))
+    FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS | FEATURE_LATTICE_DENSE))
 """
 
 _index = None
@@ -273,7 +273,7 @@ def test_x86_addons_compile_for_each_level(level):
 @pytest.mark.parametrize("level", ["x86-64-v3", "x86-64-v4"])
 def test_coordinate_lattices_compile_for_each_level(level):
     """The full and two-dimensional coordinate lattices (-DLATTICE_FULL,
-    -DLATTICE_ROWS; PPW 64) for every model shape, uint8 grey and RGBA, for
+    -DLATTICE_ROWS, -DLATTICE_POINTS: refine='auto''s candidates; PPW 64) for every model shape, uint8 grey and RGBA, for
     AVX2 (CW 8) and AVX-512 (CW 16, which this machine may not have): no
     errors, and the features kernel reports the lattice the options ask for."""
     target = ["-target", "x86_64-unknown-linux-gnu", f"-march={level}", "-cl-std=CL1.2"]
@@ -283,7 +283,7 @@ def test_coordinate_lattices_compile_for_each_level(level):
     bad = {}
     for label, cal, refine in MODELS:
         base = UndistortPlan(cal, refine=refine)
-        for extra in (engine_mod.FULL_LATTICE_OPTIONS, engine_mod.FULL_LATTICE_2D_OPTIONS):
+        for extra in engine_mod.LATTICE_CANDIDATES:
             for ch in (1, 4):
                 key = f"{label} r{refine} c{ch} {' '.join(extra)}"
                 opts = base.with_format(ch, np.dtype(np.uint8)).build_options(refine, vw, ppw)
@@ -292,5 +292,8 @@ def test_coordinate_lattices_compile_for_each_level(level):
                     bad[key] = errors[:3]
                     continue
                 assert "lattice_full" in features and "lattice" in features, (key, features)
-                assert ("lattice_rows" in features) == (len(extra) > 1), (key, features)
+                assert ("lattice_rows" in features) == any(
+                    o.startswith("-DLATTICE_ROWS=") for o in extra), (key, features)
+                assert ("lattice_dense" in features) == ("-DLATTICE_POINTS=32" in extra), (
+                    key, features)
     assert not bad, f"{len(bad)} lattice variants fail to compile for {level}: {bad}"

@@ -87,6 +87,16 @@ LATTICE_ROWS = 4
 LATTICE_BLOCKS = 4
 FULL_LATTICE_2D_OPTIONS = FULL_LATTICE_OPTIONS + (f"-DLATTICE_ROWS={LATTICE_ROWS}",
                                                   f"-DLATTICE_BLOCKS={LATTICE_BLOCKS}")
+#: the dense lattice, tried where those miss the tolerance: 32 points per 64-pixel item
+#: (half the spacing, a quarter of the interpolation error along the row), on every
+#: second row (-DLATTICE_POINTS=32, codegen.LATTICE_POINTS), then on every row
+DENSE_LATTICE_OPTIONS = FULL_LATTICE_OPTIONS + ("-DLATTICE_POINTS=32",)
+DENSE_LATTICE_2D_OPTIONS = DENSE_LATTICE_OPTIONS + (
+    "-DLATTICE_ROWS=2", f"-DLATTICE_BLOCKS={2 * LATTICE_BLOCKS}")
+#: the lattice layouts refine="auto" tries, cheapest first (model evaluations per
+#: pixel: 16 (B + 1) / (64 4 B), 1/4, 32 (2 B + 1) / (64 4 B), 1/2)
+LATTICE_CANDIDATES = (FULL_LATTICE_2D_OPTIONS, FULL_LATTICE_OPTIONS,
+                      DENSE_LATTICE_2D_OPTIONS, DENSE_LATTICE_OPTIONS)
 #: the same for OpenCV calibrations, with a tolerance that keeps uint8 outputs within
 #: 1 LSB of the float64 bilinear at OpenCV's own map: a position error e moves a
 #: bilinear uint8 sample by at most 255 (|ex| + |ey|) <= 255 sqrt(2) e, under 0.9 LSB
@@ -607,16 +617,19 @@ class Undistorter:
             # lattices would write (slightly) different values there
             # two-dimensional first, with 0, 1, 2 steps; then the row lattice,
             # only with the step count that came closest (one build, not three)
-            self._extra_options = list(FULL_LATTICE_2D_OPTIONS)
+            first, *rest = LATTICE_CANDIDATES
+            self._extra_options = list(first)
             cand, errors = self._auto_steps(keep=True)
             if cand[1]["max_px"] <= REFINE_TOLERANCE_PX:
-                best, options = cand, list(FULL_LATTICE_2D_OPTIONS)
+                best, options = cand, list(first)
             else:
                 r = min(errors, key=lambda k: errors[k]["max_px"])
-                self._extra_options = list(FULL_LATTICE_OPTIONS)
-                err = self._measure(self._build(r, image=False), r)
-                if err["max_px"] <= REFINE_TOLERANCE_PX:
-                    best, options = (r, err), list(FULL_LATTICE_OPTIONS)
+                for opts in rest:
+                    self._extra_options = list(opts)
+                    err = self._measure(self._build(r, image=False), r)
+                    if err["max_px"] <= REFINE_TOLERANCE_PX:
+                        best, options = (r, err), list(opts)
+                        break
             self._extra_options = []
         if best is None:
             best, options = self._auto_steps(), []
@@ -659,7 +672,7 @@ class Undistorter:
             hit = _auto_cache.get(key)
         if hit is None:
             hit = (None, [])
-            for opts in (FULL_LATTICE_2D_OPTIONS, FULL_LATTICE_OPTIONS):
+            for opts in LATTICE_CANDIDATES:
                 self._extra_options = list(opts)
                 err = self._measure(self._build(0, image=False), 0)
                 if err["max_px"] <= DIRECT_LATTICE_TOLERANCE_PX and err["unconverged"] == 0:

@@ -72,6 +72,9 @@ FEATURES = {
     "lattice_rows": (4096, None, "the full lattice on every LATTICE_ROWS-th row only, blended "
                                  "between rows (-DLATTICE_ROWS, chosen by refine='auto' where its "
                                  "measured error is within tolerance)"),
+    "lattice_dense": (8192, None, "the full lattice at 32 points per 64 pixels (-DLATTICE_POINTS=32, "
+                                  "chosen by refine='auto' where the 16-point lattice misses the "
+                                  "tolerance)"),
 }
 
 

@@ -68,9 +68,13 @@ INLINE vf SAT_ROUND(const vf val)
  * names src, I0, I1 (the pairs' top and bottom row indices), wx and wy.  Used by
  * the portable sampler (samplers/bilinear.cl) and the x86 add-on (x86/rows.cl). */
 #define PIXEL_PAIR_LERP(o, i0, i1)                                                      \
+    PIXEL_PAIR_LERP_AT(o, i0, i1, src + LANE(I0, i0), src + LANE(I0, i1),               \
+                       src + LANE(I1, i0), src + LANE(I1, i1))
+/* the same with the four pairs' addresses given (top row i0, i1; bottom row i0, i1) */
+#define PIXEL_PAIR_LERP_AT(o, i0, i1, P0A, P0B, P1A, P1B)                               \
     {                                                                                   \
-        const float8 f0a = PIXPAIR(src + LANE(I0, i0)), f0b = PIXPAIR(src + LANE(I0, i1)); \
-        const float8 f1a = PIXPAIR(src + LANE(I1, i0)), f1b = PIXPAIR(src + LANE(I1, i1)); \
+        const float8 f0a = PIXPAIR(P0A), f0b = PIXPAIR(P0B);                            \
+        const float8 f1a = PIXPAIR(P1A), f1b = PIXPAIR(P1B);                            \
         const float8 a0 = (float8)(f0a.lo, f0b.lo), b0 = (float8)(f0a.hi, f0b.hi);     \
         const float8 a1 = (float8)(f1a.lo, f1b.lo), b1 = (float8)(f1a.hi, f1b.hi);     \
         const float8 wx8 = (float8)((float4)(LANE(wx, i0)), (float4)(LANE(wx, i1)));      \

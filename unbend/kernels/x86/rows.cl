@@ -193,19 +193,44 @@ INLINE int x86_interior_rgba(__global const pix_t *restrict src, __global pix_t 
 {
     if (!interior)
         return 0;
-    const vi I0 = (y0 * W + cx) * 4, I1 = I0 + W * 4;
-    typedef struct __attribute__((packed)) { uchar8 v; } u64_store;
+    /* the bottom row's pairs at a scalar offset from the top row's (one index
+     * taken out of the vector per lane, not two) */
+    const vi I0 = (y0 * W + cx) * 4;
+    const int rs = W * 4;
 #define PIXPAIR(p) convert_float8((uchar8)(*(__global const uchar4 *)(p), \
                                            *(__global const uchar4 *)((p) + 4)))
-#define LANE_PAIR(i0, i1)                                                               \
+#define LANE_PAIR(j, i0, i1)                                                            \
+    int8 r##j;                                                                          \
     {                                                                                   \
+        __global const pix_t *pa = src + LANE(I0, i0), *pb = src + LANE(I0, i1);        \
         float8 o;                                                                       \
-        PIXEL_PAIR_LERP(o, i0, i1)                                                      \
-        ((__global u64_store *)(q + 4 * i0))->v = convert_uchar8(o + 0.5f);             \
+        PIXEL_PAIR_LERP_AT(o, i0, i1, pa, pb, pa + rs, pb + rs)                         \
+        r##j = convert_int8(o + 0.5f);                                                  \
     }
-    LANE_PAIR(0, 1) LANE_PAIR(2, 3) LANE_PAIR(4, 5) LANE_PAIR(6, 7)
+    LANE_PAIR(0, 0, 1) LANE_PAIR(1, 2, 3) LANE_PAIR(2, 4, 5) LANE_PAIR(3, 6, 7)
 #undef LANE_PAIR
 #undef PIXPAIR
+    /* the four pairs' 32 values (each in [0, 255]: no saturation binds) to bytes
+     * at once: two packssdw and a packuswb, which work within 128-bit halves and
+     * leave the pixels in the order 0 2 4 6 | 1 3 5 7, and a vpermd back; one
+     * 32-byte store (where four 8-byte conversions and stores took 20 instructions) */
+#if defined(__has_builtin) && __has_builtin(__builtin_ia32_packssdw256) && \
+    __has_builtin(__builtin_ia32_packuswb256) && __has_builtin(__builtin_ia32_permvarsi256)
+    typedef int v8i __attribute__((vector_size(32)));
+    typedef short v16s __attribute__((vector_size(32)));
+    typedef char v32c __attribute__((vector_size(32)));
+    typedef struct __attribute__((packed)) { int8 v; } i256_store;
+    const v16s p01 = __builtin_ia32_packssdw256((v8i)r0, (v8i)r1);
+    const v16s p23 = __builtin_ia32_packssdw256((v8i)r2, (v8i)r3);
+    const v32c b = __builtin_ia32_packuswb256(p01, p23);
+    ((__global i256_store *)q)->v = __builtin_ia32_permvarsi256(as_int8((v8i)b), (int8)(0, 4, 1, 5, 2, 6, 3, 7));
+#else
+    typedef struct __attribute__((packed)) { uchar8 v; } u64_store;
+    ((__global u64_store *)q)->v = convert_uchar8(r0);
+    ((__global u64_store *)(q + 8))->v = convert_uchar8(r1);
+    ((__global u64_store *)(q + 16))->v = convert_uchar8(r2);
+    ((__global u64_store *)(q + 24))->v = convert_uchar8(r3);
+#endif
     return 1;
 }
 #define SAMPLER_INTERIOR x86_interior_rgba

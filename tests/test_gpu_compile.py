@@ -166,7 +166,7 @@ _PROBE = """
 #pragma message("unbend-features=" UNBEND_STR(FEATURE_ROW_WINDOWS | FEATURE_WIDE_SAMPLER | \
     FEATURE_WIDE_COORDS | FEATURE_FAST_RECIP | FEATURE_LATTICE | FEATURE_ROW_POLY | \
     FEATURE_NEWTON_WRITTEN_OUT | FEATURE_FLOOR_PS | FEATURE_INTERIOR_ROUND | \
-    FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS | FEATURE_LATTICE_DENSE))
+    FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS | FEATURE_LATTICE_DENSE | FEATURE_GROUP_PAIRS))
 """
 
 _index = None
@@ -263,6 +263,8 @@ def test_x86_addons_compile_for_each_level(level):
                     want.add("floor_ps")
                     if not avx512 and u8 and ch in (1, 4):
                         want.add("interior_round")
+                    if not avx512 and ppw % 16 == 0 and (ch == 1 or (u8 and ch == 4)):
+                        want.add("group_pairs")     # 8-lane groups two at a time (AVX2)
                     got = set(features) - {"lattice", "row_poly", "newton_written_out"}
                     assert got == want, (key, sorted(got), sorted(want))
                     if label == "brown" and refine and ppw == 64:

@@ -75,6 +75,8 @@ FEATURES = {
     "lattice_dense": (8192, None, "the full lattice at 32 points per 64 pixels (-DLATTICE_POINTS=32, "
                                   "chosen by refine='auto' where the 16-point lattice misses the "
                                   "tolerance)"),
+    "group_pairs": (16384, "NO_GROUP_PAIRS", "x86 AVX2 bilinear: two groups of 8 interior pixels "
+                                             "sampled at once, their dependency chains interleaved"),
 }
 
 

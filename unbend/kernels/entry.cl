@@ -116,6 +116,59 @@
 #endif
 #define SAMPLE_CW_LAT(g) LAT_GROUP(g, SAMPLE_CW)
 
+/* Two groups of CW = VW pixels at once where the sampler has the pair hook
+ * (x86/rows.cl: both groups' dependency chains interleaved): every lane of
+ * both interior, and SAMPLER_PAIR did them; else each group on its own */
+#if defined(SAMPLER_PAIR) && CW == VW && VW == 8 && PPW % (2 * VW) == 0 && \
+    (PPW == 64 || !defined(LATTICE))
+#define GROUP_PAIRS 1
+#define SAMPLE_PAIR(u0, ug0, bx0, by0, u1, ug1, bx1, by1)                                   \
+    {                                                                                        \
+        const vi in0 = SAMPLER_INTERIOR_TEST(u0, bx0, by0);                                  \
+        const vi in1 = SAMPLER_INTERIOR_TEST(u1, bx1, by1);                                  \
+        if (!(ALL_LANES(in0 & in1) &&                                                        \
+              SAMPLER_PAIR(src, dst, W, H, v, u0, ug0, bx0, by0, u1, ug1, bx1, by1))) {     \
+            SAMPLE_VW(u0, ug0, bx0, by0)                                                     \
+            SAMPLE_VW(u1, ug1, bx1, by1)                                                     \
+        }                                                                                    \
+    }
+#ifdef LATTICE
+/* FOR_GROUPS(M) names the 8 groups; the pairs are (0, 1) (2, 3) (4, 5) (6, 7) */
+#define SAMPLE_PAIR_LAT(g0, g1)                                                              \
+    {                                                                                        \
+        const int ug0 = ub + (g0) * CW, ug1 = ub + (g1) * CW;                                \
+        const ci u0 = ug0 + CLANES, u1 = ug1 + CLANES;                                       \
+        cf bx0, by0, bx1, by1;                                                               \
+        GROUP_OFFSET(g0, u0, bx0, by0)                                                       \
+        GROUP_OFFSET(g1, u1, bx1, by1)                                                       \
+        SAMPLE_PAIR(u0, ug0, bx0, by0, u1, ug1, bx1, by1)                                    \
+    }
+#define SAMPLE_PAIRS_LAT(g) SAMPLE_PAIRS_##g
+#define SAMPLE_PAIRS_0 SAMPLE_PAIR_LAT(0, 1)
+#define SAMPLE_PAIRS_1
+#define SAMPLE_PAIRS_2 SAMPLE_PAIR_LAT(2, 3)
+#define SAMPLE_PAIRS_3
+#define SAMPLE_PAIRS_4 SAMPLE_PAIR_LAT(4, 5)
+#define SAMPLE_PAIRS_5
+#define SAMPLE_PAIRS_6 SAMPLE_PAIR_LAT(6, 7)
+#define SAMPLE_PAIRS_7
+#define PIXEL_GROUPS COORDINATE_GROUPS(SAMPLE_PAIRS)
+#else
+/* per pixel: the source offsets of two groups, then the pair */
+#define PIXEL_GROUPS                                                                         \
+    for (int h = 0; h < PPW; h += 2 * CW) {                                                  \
+        const int ug0 = ub + h, ug1 = ug0 + CW;                                              \
+        const ci u0 = ug0 + CLANES, u1 = ug1 + CLANES;                                       \
+        cf bx0, by0, bx1, by1;                                                               \
+        source_offset(u0, v, &bx0, &by0);                                                    \
+        source_offset(u1, v, &bx1, &by1);                                                    \
+        SAMPLE_PAIR(u0, ug0, bx0, by0, u1, ug1, bx1, by1)                                    \
+    }
+#endif
+#else
+#define PIXEL_GROUPS COORDINATE_GROUPS(SAMPLE_CW)
+#endif
+
 /* Undistort one image: dst (H x W x CHANNELS) from src (same size, W >= max(2, PPW)).
  * border: 0 constant (taps outside take border_value), 1 replicate. */
 __kernel void KNAME(DTNAME, CHANNELS)(__global const pix_t *restrict src,
@@ -124,7 +177,7 @@ __kernel void KNAME(DTNAME, CHANNELS)(__global const pix_t *restrict src,
                                       const int border, const float border_value)
 {
     ROW_AND_COLUMNS;
-    COORDINATE_GROUPS(SAMPLE_CW)
+    PIXEL_GROUPS
 }
 
 /* VW map entries from column ub */
@@ -237,6 +290,11 @@ __kernel void maps(__global float *restrict map_x, __global float *restrict map_
 #else
 #define FEATURE_LATTICE_ROWS 0
 #endif
+#ifdef GROUP_PAIRS
+#define FEATURE_GROUP_PAIRS 16384
+#else
+#define FEATURE_GROUP_PAIRS 0
+#endif
 
 #if defined(LATTICE) && defined(LATTICE_FULL) && LATTICE_POINTS == 32
 #define FEATURE_LATTICE_DENSE 8192
@@ -250,5 +308,5 @@ __kernel void features(__global int *out)
              FEATURE_LATTICE | FEATURE_ROW_POLY | FEATURE_NEWTON_WRITTEN_OUT | FEATURE_ROW_WORDS |
              FEATURE_GAIN_LATTICE | FEATURE_FLOOR_PS |
              FEATURE_INTERIOR_ROUND | FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS |
-             FEATURE_LATTICE_DENSE;
+             FEATURE_LATTICE_DENSE | FEATURE_GROUP_PAIRS;
 }

@@ -19,6 +19,9 @@
  *       samples and stores interior lanes itself; 0 where it does not apply
  *   SAMPLER_STORE_C3(q, R, G, B), SAMPLER_STORE_C4(q, R, G, B, A)
  *       the interleaved store of the converted channels
+ * and the entry point's (entry.cl):
+ *   SAMPLER_PAIR(src, dst, W, H, v, u0, ug0, bx0, by0, u1, ug1, bx1, by1)
+ *       two interior 8-lane groups at once (x86_pair, at the end); 0: one at a time
  */
 
 /* PERM2_PS(lo, i, hi): lane i (0..15) of the 16 floats lo | hi for each of 8
@@ -48,14 +51,33 @@ typedef struct __attribute__((packed)) { uchar16 v; } u128_unaligned;
  * every lane's top row wylo or wylo + 1 (wdy 0 or 1), and the three rows and
  * `room` columns from wxlo inside the image.  Declares wxlo, wylo, wdy,
  * wo = cx - wxlo and window (the test's result). */
-#define ROW_WINDOW(span, room)                                                              \
-    const int wxlo = LANE(cx, 0);                                                           \
-    const int wylo = LANE(y0, 0) < LANE(y0, 7) ? LANE(y0, 0) : LANE(y0, 7);                \
-    const vi wdy = y0 - wylo, wo = cx - wxlo;                                               \
-    const int window = interior &                                                           \
-        ALL_LANES((as_uint8(wo) <= (uint8)(span)) & (as_uint8(wdy) <= (uint8)(1u))) &      \
-        (wylo + 2 <= H - 1) & (wxlo + (room) <= W)
+#define ROW_WINDOW(span, room) ROW_WINDOW_K(, span, room)
+/* the same on cx##k, y0##k, declaring wxlo##k .. window##k (x86_pair_c1: two groups) */
+#define ROW_WINDOW_K(k, span, room)                                                         \
+    const int wxlo##k = LANE(cx##k, 0);                                                     \
+    const int wylo##k = LANE(y0##k, 0) < LANE(y0##k, 7) ? LANE(y0##k, 0) : LANE(y0##k, 7); \
+    const vi wdy##k = y0##k - wylo##k, wo##k = cx##k - wxlo##k;                             \
+    const int window##k = interior &                                                        \
+        ALL_LANES((as_uint8(wo##k) <= (uint8)(span)) & (as_uint8(wdy##k) <= (uint8)(1u))) & \
+        (wylo##k + 2 <= H - 1) & (wxlo##k + (room) <= W)
 #if DTYPE == 0 && CHANNELS == 1 && defined(ROW_PSHUFB)
+/* the taps of a window that passed ROW_WINDOW (x86_taps_c1 below, x86_pair_c1) */
+INLINE void x86_window_taps_c1(__global const pix_t *restrict src, const int W, const int wxlo,
+                               const int wylo, const vi wdy, const vi wo,
+                               vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
+{
+    const uchar8 ia = convert_uchar8(wo);
+    const uchar16 idx = (uchar16)(ia, ia + (uchar8)(1));
+    __global const pix_t *row = src + wylo * W + wxlo;
+    const uchar16 s0 = PSHUFB(W16AT(row), idx);
+    const uchar16 s1 = PSHUFB(W16AT(row + W), idx);
+    const uchar16 s2 = PSHUFB(W16AT(row + 2 * W), idx);
+    const char8 down = convert_char8(wdy != 0);     /* the lane's top row is wylo + 1 */
+    *A0_0 = TO_F(convert_int8(down ? s1.lo : s0.lo));
+    *B0_0 = TO_F(convert_int8(down ? s1.hi : s0.hi));
+    *A1_0 = TO_F(convert_int8(down ? s2.lo : s1.lo));
+    *B1_0 = TO_F(convert_int8(down ? s2.hi : s1.hi));
+}
 INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const int H,
                        const int interior, const vi cx, const vi y0,
                        vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
@@ -72,17 +94,7 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
     ROW_WINDOW(14u, 16);
     if (!window)
         return 0;
-    const uchar8 ia = convert_uchar8(wo);
-    const uchar16 idx = (uchar16)(ia, ia + (uchar8)(1));
-    __global const pix_t *row = src + wylo * W + wxlo;
-    const uchar16 s0 = PSHUFB(W16AT(row), idx);
-    const uchar16 s1 = PSHUFB(W16AT(row + W), idx);
-    const uchar16 s2 = PSHUFB(W16AT(row + 2 * W), idx);
-    const char8 down = convert_char8(wdy != 0);     /* the lane's top row is wylo + 1 */
-    *A0_0 = TO_F(convert_int8(down ? s1.lo : s0.lo));
-    *B0_0 = TO_F(convert_int8(down ? s1.hi : s0.hi));
-    *A1_0 = TO_F(convert_int8(down ? s2.lo : s1.lo));
-    *B1_0 = TO_F(convert_int8(down ? s2.hi : s1.hi));
+    x86_window_taps_c1(src, W, wxlo, wylo, wdy, wo, A0_0, B0_0, A1_0, B1_0);
     return 1;
 }
 #define SAMPLER_TAPS_C1 x86_taps_c1
@@ -91,13 +103,10 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
  * bytes per row from the first lane's pixel, every lane's pair within 14
  * pixels of it; tap a and tap b of the 8 lanes are one 16-byte result each
  * (two shuffles: one per half of the window). */
-INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const int H,
-                       const int interior, const vi cx, const vi y0,
-                       vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
+INLINE void x86_window_taps_c1(__global const pix_t *restrict src, const int W, const int wxlo,
+                               const int wylo, const vi wdy, const vi wo,
+                               vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
 {
-    ROW_WINDOW(14u, 16);
-    if (!window)
-        return 0;
     /* byte k of lane j's pixel o_j: 2 o_j + k; tap b: + 2 */
     const uchar8 b2 = convert_uchar8(2 * wo);
     const uchar16 ia = (uchar16)(b2, b2 + (uchar8)(1)).s08192a3b4c5d6e7f;
@@ -114,6 +123,15 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
     *B0_0 = TO_F(convert_int8(down ? as_ushort8(tb1) : as_ushort8(tb0)));
     *A1_0 = TO_F(convert_int8(down ? as_ushort8(ta2) : as_ushort8(ta1)));
     *B1_0 = TO_F(convert_int8(down ? as_ushort8(tb2) : as_ushort8(tb1)));
+}
+INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const int H,
+                       const int interior, const vi cx, const vi y0,
+                       vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
+{
+    ROW_WINDOW(14u, 16);
+    if (!window)
+        return 0;
+    x86_window_taps_c1(src, W, wxlo, wylo, wdy, wo, A0_0, B0_0, A1_0, B1_0);
     return 1;
 }
 #define SAMPLER_TAPS_C1 x86_taps_c1
@@ -122,13 +140,10 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
  * three rows from the first lane's pixel, every lane's pair within 14 pixels
  * of it; tap a and tap b of the 8 lanes are one two-source permute each
  * (PERM2_PS: vpermi2ps, or two vpermps and a blend) per row. */
-INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const int H,
-                       const int interior, const vi cx, const vi y0,
-                       vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
+INLINE void x86_window_taps_c1(__global const pix_t *restrict src, const int W, const int wxlo,
+                               const int wylo, const vi wdy, const vi wo,
+                               vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
 {
-    ROW_WINDOW(14u, 16);
-    if (!window)
-        return 0;
     typedef struct __attribute__((packed)) { float8 v; } f256_unaligned;
 #define F8AT(p) (((__global const f256_unaligned *)(p))->v)
     __global const float *row = src + wylo * W + wxlo;
@@ -144,6 +159,15 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
     *B0_0 = down ? tb1 : tb0;
     *A1_0 = down ? ta2 : ta1;
     *B1_0 = down ? tb2 : tb1;
+}
+INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const int H,
+                       const int interior, const vi cx, const vi y0,
+                       vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
+{
+    ROW_WINDOW(14u, 16);
+    if (!window)
+        return 0;
+    x86_window_taps_c1(src, W, wxlo, wylo, wdy, wo, A0_0, B0_0, A1_0, B1_0);
     return 1;
 }
 #define SAMPLER_TAPS_C1 x86_taps_c1
@@ -362,4 +386,72 @@ INLINE void x86_store_c3(__global pix_t *restrict q, const vpix R, const vpix G,
     ((__global u64_store *)(q + 16))->v = o1.lo;
 }
 #define SAMPLER_STORE_C3 x86_store_c3
+#endif
+
+/* Group pairs: SAMPLER_PAIR (entry.cl) samples and stores two groups of 8
+ * interior lanes at once, each exactly as sample_store's interior path does
+ * (the same floor, weights, window test, taps and float operations, so the
+ * same bytes), but with both groups' window tests first and both groups'
+ * loads and arithmetic in one basic block, so that the compiler interleaves
+ * the two dependency chains.  Measured on AVX2 (Zen 3, gray8): 1.12-1.20x
+ * the kernel that samples one group after the other, which is bound by
+ * those chains' latency, not by loads or instruction count.  0: a window
+ * does not apply; the caller samples each group on its own.  CW 8 with a
+ * floor instruction only; -DNO_GROUP_PAIRS: one group at a time. */
+#if VW == 8 && defined(FLOOR_VF) && !defined(NO_GROUP_PAIRS) && \
+    ((CHANNELS == 1 && defined(SAMPLER_TAPS_C1)) || \
+     (CHANNELS == 4 && DTYPE == 0 && defined(X86_INTERIOR_ROUND)))
+/* sample_store's interior floor, weights, columns and rows, and the store
+ * address, for group k (u##k, ug##k, bx##k, by##k) */
+#define PAIR_PREP(k)                                                                        \
+    const vf flx##k = FLOOR_VF(bx##k), fly##k = FLOOR_VF(by##k);                            \
+    const vf wx##k = bx##k - flx##k, wy##k = by##k - fly##k;                                \
+    const vi cx##k = u##k + TO_I(flx##k), y0##k = v + TO_I(fly##k);                         \
+    __global pix_t *q##k = dst + (v * W + ug##k) * CHANNELS;
+#if CHANNELS == 1
+/* the value sample_store stores: rounded without the clamp where
+ * x86_interior_c1 does (uint8, AVX2), else CONVERT_OUT */
+#ifdef X86_INTERIOR_ROUND
+#define PAIR_OUT(val) TO_PIX((val) + 0.5f)
+#else
+#define PAIR_OUT(val) CONVERT_OUT(val)
+#endif
+#define PAIR_LERP(k)                                                                        \
+    {                                                                                       \
+        vf a0, b0, a1, b1;                                                                  \
+        x86_window_taps_c1(src, W, wxlo##k, wylo##k, wdy##k, wo##k, &a0, &b0, &a1, &b1);   \
+        const vf top = a0 + wx##k * (b0 - a0);                                              \
+        const vf bot = a1 + wx##k * (b1 - a1);                                              \
+        ((__global vpix_u *)q##k)->v = PAIR_OUT(top + wy##k * (bot - top));                 \
+    }
+INLINE int x86_pair(__global const pix_t *restrict src, __global pix_t *restrict dst,
+                    const int W, const int H, const int v,
+                    const vi u0, const int ug0, const vf bx0, const vf by0,
+                    const vi u1, const int ug1, const vf bx1, const vf by1)
+{
+    const int interior = 1;
+    PAIR_PREP(0) PAIR_PREP(1)
+    ROW_WINDOW_K(0, 14u, 16);
+    ROW_WINDOW_K(1, 14u, 16);
+    if (!(window0 & window1))
+        return 0;
+    PAIR_LERP(0) PAIR_LERP(1)
+    return 1;
+}
+#undef PAIR_LERP
+#else
+/* uint8 RGBA, AVX2: x86_interior_rgba (no window test) on both groups */
+INLINE int x86_pair(__global const pix_t *restrict src, __global pix_t *restrict dst,
+                    const int W, const int H, const int v,
+                    const vi u0, const int ug0, const vf bx0, const vf by0,
+                    const vi u1, const int ug1, const vf bx1, const vf by1)
+{
+    PAIR_PREP(0) PAIR_PREP(1)
+    x86_interior_rgba(src, q0, W, H, 1, cx0, y00, wx0, wy0);
+    x86_interior_rgba(src, q1, W, H, 1, cx1, y01, wx1, wy1);
+    return 1;
+}
+#endif
+#undef PAIR_PREP
+#define SAMPLER_PAIR x86_pair
 #endif

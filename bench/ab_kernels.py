@@ -44,21 +44,21 @@ CASES = {"gray8": (1, np.uint8), "rgb8": (3, np.uint8), "rgba8": (4, np.uint8),
 def _with_kernels(folder, make, blocks=None):
     """``make()`` with the program source joined from ``folder`` (None: the package's)
     and, with ``blocks``, the two-dimensional lattice's -DLATTICE_BLOCKS set to it."""
-    real, real_2d = source.read_kernel_file, engine_mod.FULL_LATTICE_2D_OPTIONS
+    real, real_cands = source.read_kernel_file, engine_mod.LATTICE_CANDIDATES
     source._texts.clear()
     source._joined.clear()
     engine_mod._auto_cache.clear()
     if folder is not None:
         source.read_kernel_file = lambda name: (Path(folder) / name).read_text(encoding="utf-8")
-    if blocks is not None:
-        engine_mod.FULL_LATTICE_2D_OPTIONS = tuple(
-            o for o in real_2d if not o.startswith("-DLATTICE_BLOCKS=")) + (
-            f"-DLATTICE_BLOCKS={blocks}",)
+    if blocks is not None:       # every candidate lattice that has blocks (refine="auto")
+        engine_mod.LATTICE_CANDIDATES = tuple(
+            tuple(f"-DLATTICE_BLOCKS={blocks}" if o.startswith("-DLATTICE_BLOCKS=") else o
+                  for o in opts) for opts in real_cands)
     try:
         return make()
     finally:
         source.read_kernel_file = real
-        engine_mod.FULL_LATTICE_2D_OPTIONS = real_2d
+        engine_mod.LATTICE_CANDIDATES = real_cands
         engine_mod._auto_cache.clear()
         source._texts.clear()
         source._joined.clear()
@@ -81,7 +81,8 @@ def main(argv=None) -> None:
                     help="'suite' (1 for bench, 2 otherwise, auto for imported OpenCV models), "
                          "'auto', or a number of Newton steps")
     ap.add_argument("--old-blocks", type=int, default=None,
-                    help="-DLATTICE_BLOCKS of A's two-dimensional lattice (default: the engine's)")
+                    help="-DLATTICE_BLOCKS of A's two-dimensional lattices (default: the "
+                         "engine's; 1 for kernels from before the blocks)")
     ap.add_argument("--new-blocks", type=int, default=None, help="the same for B")
     ap.add_argument("--check-only", action="store_true", help="bit identity only, no timing")
     a = ap.parse_args(argv)

@@ -418,8 +418,9 @@ def format_lens_markdown(report: dict) -> str:
         S, R, E = c["stats"], c["ratios_vs_cv2_remap_32f"], c["mapping_error"]
         P = c["paired_ratios_vs_cv2_remap_32f"]
         feats = c.get("features") or []
-        lat = (" (2-D lattice)" if "lattice_rows" in feats else
-               " (full lattice)" if "lattice_full" in feats else
+        dense = "dense " if "lattice_dense" in feats else ""
+        lat = (f" ({dense}2-D lattice)" if "lattice_rows" in feats else
+               f" ({dense}full lattice)" if "lattice_full" in feats else
                " (lattice)" if c["newton_lattice"] else "")
         lines.append(
             f"| {c['lens']} | {c['size'][0]}x{c['size'][1]} | {c['case']} | {c['refine']}{lat} "

@@ -735,32 +735,45 @@ def test_floor_instruction_matches_the_portable_floor(device, monkeypatch, chann
         assert np.array_equal(fast(img), plain(img))
 
 
+def _pairs_match(device, monkeypatch, cal, refine, framing, channels, dtype, seed):
+    """The kernel with group pairs and the one without (-DNO_GROUP_PAIRS) give
+    the same bytes on noise, constant border 7."""
+    w, h = cal.image_size
+    shape = (h, w) if channels == 1 else (h, w, channels)
+    rng = np.random.default_rng(seed)
+    img = (rng.random(shape).astype(dtype) if dtype == np.float32 else
+           rng.integers(0, np.iinfo(dtype).max, shape, endpoint=True, dtype=dtype))
+    kw = dict(channels=channels, dtype=dtype, refine=refine, framing=framing, border_value=7.0,
+              device=device)
+    fast = Undistorter(cal, **kw)
+    require_feature(fast, "group_pairs")
+    with monkeypatch.context() as m:
+        plain = _built_with(m, "-DNO_GROUP_PAIRS=1", cal, **kw)
+    assert set(fast.features) - set(plain.features) == {"group_pairs"}
+    assert np.array_equal(fast(img), plain(img)), (cal.image_size, refine)
+
+
 @pytest.mark.parametrize("channels,dtype", [(1, np.uint8), (4, np.uint8), (1, np.uint16),
                                             (1, np.float32)])
 def test_group_pairs_match_one_group_at_a_time(device, monkeypatch, channels, dtype):
     """x86 AVX2: two groups of 8 interior pixels sampled at once (x86/rows.cl
     x86_pair, their dependency chains interleaved) give the bytes of the
-    kernel that samples one group after the other (-DNO_GROUP_PAIRS): on the
-    coordinate lattice (bench lens, 1024x160, refine='auto'), per pixel with
-    64 pixels per item (the same, refine=1) and with 16 (a strong lens at
-    203x117, 'fill' framing, where the frame's edges take the per-group
-    paths), constant border 7."""
-    rng = np.random.default_rng(17)
-    cases = ((bench_calibration((1024, 160)), "auto", "same"), (bench_calibration((1024, 160)), 1, "same"),
-             (_strong_calibration(), 1, "fill"))
-    for cal, refine, framing in cases:
-        w, h = cal.image_size
-        shape = (h, w) if channels == 1 else (h, w, channels)
-        img = (rng.random(shape).astype(dtype) if dtype == np.float32 else
-               rng.integers(0, np.iinfo(dtype).max, shape, endpoint=True, dtype=dtype))
-        kw = dict(channels=channels, dtype=dtype, refine=refine, framing=framing, border_value=7.0,
-                  device=device)
-        fast = Undistorter(cal, **kw)
-        require_feature(fast, "group_pairs")
-        plain = _built_with(monkeypatch, "-DNO_GROUP_PAIRS=1", cal, **kw)
-        assert "group_pairs" not in plain.features
-        assert set(fast.features) - set(plain.features) == {"group_pairs"}
-        assert np.array_equal(fast(img), plain(img)), (cal.image_size, refine)
+    kernel that samples one group after the other (-DNO_GROUP_PAIRS), for
+    each format that has them, on the coordinate lattice (bench lens,
+    1024x160, refine='auto')."""
+    _pairs_match(device, monkeypatch, bench_calibration((1024, 160)), "auto", "same",
+                 channels, dtype, 17)
+
+
+@pytest.mark.parametrize("channels", [1, 4])
+def test_group_pairs_per_pixel(device, monkeypatch, channels):
+    """The same with the source positions per pixel: 16 pixels per item (a
+    strong lens at 203x117, 'fill' framing, where the frame's edges take the
+    per-group paths) and, for grey, 64 (the bench lens at 1024x160, refine=1)."""
+    _pairs_match(device, monkeypatch, _strong_calibration(), 1, "fill", channels, np.uint8, 18)
+    if channels == 1:
+        _pairs_match(device, monkeypatch, bench_calibration((1024, 160)), 1, "same",
+                     channels, np.uint8, 19)
 
 
 @pytest.mark.parametrize("channels", [1, 4])

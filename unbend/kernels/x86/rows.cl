@@ -61,7 +61,16 @@ typedef struct __attribute__((packed)) { uchar16 v; } u128_unaligned;
         ALL_LANES((as_uint8(wo##k) <= (uint8)(span)) & (as_uint8(wdy##k) <= (uint8)(1u))) & \
         (wylo##k + 2 <= H - 1) & (wxlo##k + (room) <= W)
 #if DTYPE == 0 && CHANNELS == 1 && defined(ROW_PSHUFB)
-/* the taps of a window that passed ROW_WINDOW (x86_taps_c1 below, x86_pair_c1) */
+/* the taps of a window that passed ROW_WINDOW (x86_taps_c1 below, x86_pair).
+ * x86 (SSSE3): the 8 lanes' taps usually lie in a 16-byte window of
+ * each of at most three rows (wylo .. wylo + 2, starting at the first
+ * lane's column wxlo): one unaligned 16-byte load per row and one
+ * byte shuffle (pshufb) per row give all 16 taps of the row, instead
+ * of 16 scalar loads.  Where the lanes' columns span more than 15
+ * bytes, their rows more than two, or a window would leave the
+ * image, x86_taps_c1 returns 0 and samplers/bilinear.cl loads per lane.  Interior only (no
+ * clamping there: cx = x0, cy0 = y0).  Measured on an AVX-512 Xeon,
+ * 1080p gray8: about 15 % off the kernel time. */
 INLINE void x86_window_taps_c1(__global const pix_t *restrict src, const int W, const int wxlo,
                                const int wylo, const vi wdy, const vi wo,
                                vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
@@ -78,26 +87,7 @@ INLINE void x86_window_taps_c1(__global const pix_t *restrict src, const int W, 
     *A1_0 = TO_F(convert_int8(down ? s2.lo : s1.lo));
     *B1_0 = TO_F(convert_int8(down ? s2.hi : s1.hi));
 }
-INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const int H,
-                       const int interior, const vi cx, const vi y0,
-                       vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
-{
-    /* x86 (SSSE3): the 8 lanes' taps usually lie in a 16-byte window of
-     * each of at most three rows (wylo .. wylo + 2, starting at the first
-     * lane's column wxlo): one unaligned 16-byte load per row and one
-     * byte shuffle (pshufb) per row give all 16 taps of the row, instead
-     * of 16 scalar loads.  Where the lanes' columns span more than 15
-     * bytes, their rows more than two, or a window would leave the
-     * image, the per-lane loads below are used.  Interior only (no
-     * clamping there: cx = x0, cy0 = y0).  Measured on an AVX-512 Xeon,
-     * 1080p gray8: about 15 % off the kernel time. */
-    ROW_WINDOW(14u, 16);
-    if (!window)
-        return 0;
-    x86_window_taps_c1(src, W, wxlo, wylo, wdy, wo, A0_0, B0_0, A1_0, B1_0);
-    return 1;
-}
-#define SAMPLER_TAPS_C1 x86_taps_c1
+#define X86_WINDOW_TAPS_C1 1
 #elif DTYPE == 1 && CHANNELS == 1 && defined(ROW_PSHUFB)
 /* uint16 grey: the row windows of the uint8 path with 2-byte pixels: 32
  * bytes per row from the first lane's pixel, every lane's pair within 14
@@ -124,17 +114,7 @@ INLINE void x86_window_taps_c1(__global const pix_t *restrict src, const int W, 
     *A1_0 = TO_F(convert_int8(down ? as_ushort8(ta2) : as_ushort8(ta1)));
     *B1_0 = TO_F(convert_int8(down ? as_ushort8(tb2) : as_ushort8(tb1)));
 }
-INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const int H,
-                       const int interior, const vi cx, const vi y0,
-                       vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
-{
-    ROW_WINDOW(14u, 16);
-    if (!window)
-        return 0;
-    x86_window_taps_c1(src, W, wxlo, wylo, wdy, wo, A0_0, B0_0, A1_0, B1_0);
-    return 1;
-}
-#define SAMPLER_TAPS_C1 x86_taps_c1
+#define X86_WINDOW_TAPS_C1 1
 #elif DTYPE == 2 && CHANNELS == 1 && (defined(ROW_VPERMI2) || defined(ROW_VPERM2))
 /* float32 grey, AVX-512VL or AVX2: 16 floats (two 32-byte loads) of each of
  * three rows from the first lane's pixel, every lane's pair within 14 pixels
@@ -160,6 +140,11 @@ INLINE void x86_window_taps_c1(__global const pix_t *restrict src, const int W, 
     *A1_0 = down ? ta2 : ta1;
     *B1_0 = down ? tb2 : tb1;
 }
+#define X86_WINDOW_TAPS_C1 1
+#endif
+#ifdef X86_WINDOW_TAPS_C1
+/* one-channel interior lanes: the row window's test, then its taps (0: the
+ * per-lane loads) */
 INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const int H,
                        const int interior, const vi cx, const vi y0,
                        vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)

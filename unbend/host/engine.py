@@ -328,9 +328,10 @@ class Undistorter:
         and logs a warning.  On CPU frames at least LATTICE_MIN_WIDTH wide and
         a multiple of 64, ``"auto"`` first tries the whole source position on
         a lattice (16 points per 64 pixels, on every 4th row and blended
-        between rows, then on every row; ``kernels/lattice.cl``), with the
-        same test: the first that stays within 0.01 px is kept (the
-        ``lattice_rows`` / ``lattice_full`` features).  That is faster, and
+        between rows, then on every row; then 32 points, on every 2nd row,
+        then on every row: LATTICE_CANDIDATES, ``kernels/lattice.cl``), with
+        the same test: the first that stays within 0.01 px is kept (the
+        ``lattice_rows`` / ``lattice_full`` / ``lattice_dense`` features).  That is faster, and
         uses more of the tolerance (bench lens at 1280x960: 1.2e-3 px
         against 1.6e-4 px per pixel).  An explicit count evaluates the closed
         form at every pixel; the same figure is then measured lazily, on
@@ -459,8 +460,8 @@ class Undistorter:
         self.vector_width, self.pixels_per_item, self.addons = kernel_layout(
             self._cpu, w, self.portable)
         self._check_device_memory()
-        #: extra build options chosen by refine="auto": FULL_LATTICE_OPTIONS where the
-        #: whole source position on the lattice is within the tolerance, else
+        #: extra build options chosen by refine="auto": one of LATTICE_CANDIDATES where
+        #: the whole source position on that lattice is within the tolerance, else
         #: ["-DNO_GAIN_LATTICE=1"] where it found the gain on the lattice short of
         #: the tolerance and the per-pixel gain not
         self._extra_options = []

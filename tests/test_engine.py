@@ -307,13 +307,25 @@ def test_round_trip(device, lens, dtype):
 
 
 # ------------------------------------------------------------------ interface
-@pytest.mark.parametrize("zero_copy", [False, True])
-def test_layouts_and_out(device, monkeypatch, zero_copy):
-    monkeypatch.setattr(engine_mod, "USE_ZERO_COPY", zero_copy)
+@pytest.mark.parametrize("path", ["copy", "map", "direct"])
+def test_layouts_and_out(device, monkeypatch, path):
+    """Every layout of image and out on each memory path: copies in and out of
+    engine buffers, zero copy with the result mapped, and zero copy waiting for
+    the kernel alone (PoCL's CPU devices, SKIP_MAP_ON_POCL_CPU)."""
+    monkeypatch.setattr(engine_mod, "USE_ZERO_COPY", path != "copy")
+    monkeypatch.setattr(engine_mod, "SKIP_MAP_ON_POCL_CPU", path == "direct")
     cal = calibration("mild")
     u1 = Undistorter(cal, device=device)
+    assert not u1.direct_host or path == "direct"
+    if path == "direct" and not u1.direct_host:
+        pytest.skip(f"not a PoCL CPU device: {u1.device.name}")
     img = textured((H, W), np.uint8, seed=5)
     ref = u1(img)
+    if path != "copy":
+        # the same bytes as the copy path's (engine buffers, copied in and out)
+        monkeypatch.setattr(engine_mod, "USE_ZERO_COPY", False)
+        assert np.array_equal(Undistorter(cal, device=device)(img), ref)
+        monkeypatch.setattr(engine_mod, "USE_ZERO_COPY", True)
     assert ref.shape == (H, W)
     out3 = u1(img[:, :, None])                              # HxWx1 accepted
     assert out3.shape == (H, W, 1) and np.array_equal(out3[..., 0], ref)

@@ -259,6 +259,15 @@ def shares_host_memory(device) -> bool:
         return False
 
 
+def is_pocl(device) -> bool:
+    """Whether ``device`` belongs to PoCL (the platform "Portable Computing Language")."""
+    cl = import_cl()
+    try:
+        return "portable computing language" in device.platform.name.lower()
+    except cl.Error:  # pragma: no cover - a platform that cannot say its name
+        return False
+
+
 def describe_device(device) -> dict:
     """Facts about one device (the rows of :func:`list_devices`)."""
     cl = import_cl()

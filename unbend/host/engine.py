@@ -47,7 +47,7 @@ from ..calib.model import BrownModel
 from ..calib.reference import CHECK_PIXELS, frame_stride, invert, output_positions
 from ..errors import CalibrationError, ImageError, OpenCLError
 from .cache import get_program
-from .context import import_cl, resolve, shares_host_memory
+from .context import import_cl, is_pocl, resolve, shares_host_memory
 from .plan import (BORDERS, CHANNELS, DTYPES, MAX_REFINE, MAX_TERMS, UndistortPlan,  # noqa: F401
                    check_format)
 from .source import ADDONS, decode_features, undistort_source
@@ -123,12 +123,21 @@ GPU_GROUP_ITEMS = 256
 #: wraps them in CL_MEM_USE_HOST_PTR buffers (no device memory, no copies on
 #: PoCL, where mapping such a buffer returns the array itself), and the result
 #: is mapped for reading once the kernel is done, which is where a runtime
-#: that keeps its own copy writes it back.  Measured on PoCL, 1080p (bench):
+#: that keeps its own copy writes it back (not on PoCL's CPU devices, which
+#: keep none: SKIP_MAP_ON_POCL_CPU).  Measured on PoCL, 1080p (bench):
 #: end to end within 0.5 ms of the kernel time, where copying in and out of
 #: engine-owned buffers added 1.5 ms (gray8) to 4.6 ms (float32 grey).  The
 #: result goes straight into ``out``: a call that fails may leave it partly
 #: written.  False: the copy path on every device.
 USE_ZERO_COPY = True
+#: On PoCL's CPU devices (its basic, pthread and tbb drivers) a CL_MEM_USE_HOST_PTR
+#: buffer's device storage is the host array itself (pocl_driver_alloc_mem_obj:
+#: the device pointer is the buffer's host pointer), so the kernel writes the
+#: caller's array in place and the map, a no-op there, is skipped: the call waits
+#: for the kernel's event alone.  Measured at 1280x960 with cv2.remap interleaved:
+#: 0.15-0.26 ms less a call (map, unmap and their completions).  Other runtimes
+#: map.  False: map everywhere.
+SKIP_MAP_ON_POCL_CPU = True
 #: Integrated GPUs (host-unified memory, not CPU devices) take the copy path:
 #: zero copy is measured faster on CPU devices (PoCL, above) only; on an
 #: integrated GPU a CL_MEM_USE_HOST_PTR buffer may be copied or left uncached
@@ -456,6 +465,10 @@ class Undistorter:
         self.last_event = None
         self._cpu = bool(self.device.type & cl.device_type.CPU)
         self.zero_copy = use_zero_copy(self._cpu, shares_host_memory(self.device))
+        #: whether the zero-copy path waits for the kernel alone, without mapping
+        #: the result (SKIP_MAP_ON_POCL_CPU)
+        self.direct_host = bool(self.zero_copy and self._cpu and SKIP_MAP_ON_POCL_CPU
+                                and is_pocl(self.device))
         #: whether the CPU add-ons were joined (CPU devices, not portable);
         #: vector_width: output pixels per vector (the kernel's VW); pixels_per_item
         #: (PPW): on CPUs (8 lanes) 64, where the Newton steps run on a lattice of
@@ -930,19 +943,23 @@ class Undistorter:
         try:
             self._set_args(src_g, dst_g)
             self.last_event = cl.enqueue_nd_range_kernel(q, self._knl, gsize, lsize)
-            # not blocking: the kernel, the map and the unmap are waited for once
-            # (measured 0.1 ms less a call than a blocking map on PoCL)
-            m, map_ev = cl.enqueue_map_buffer(q, dst_g, cl.map_flags.READ, 0, target.shape,
-                                              self.dtype, wait_for=[self.last_event],
-                                              is_blocking=False)
-            try:
-                if m.__array_interface__["data"][0] != (target.__array_interface__["data"][0]
-                                                        if target is not out else o0):
-                    map_ev.wait()
-                    np.copyto(target, m)         # a runtime that kept its own copy
-            finally:
-                m.base.release(q)
-            q.finish()
+            if self.direct_host:
+                # the kernel wrote ``target`` itself (SKIP_MAP_ON_POCL_CPU)
+                self.last_event.wait()
+            else:
+                # not blocking: the kernel, the map and the unmap are waited for once
+                # (measured 0.1 ms less a call than a blocking map on PoCL)
+                m, map_ev = cl.enqueue_map_buffer(q, dst_g, cl.map_flags.READ, 0, target.shape,
+                                                  self.dtype, wait_for=[self.last_event],
+                                                  is_blocking=False)
+                try:
+                    if m.__array_interface__["data"][0] != (target.__array_interface__["data"][0]
+                                                            if target is not out else o0):
+                        map_ev.wait()
+                        np.copyto(target, m)         # a runtime that kept its own copy
+                finally:
+                    m.base.release(q)
+                q.finish()
         finally:
             src_g.release()
             dst_g.release()
@@ -1005,6 +1022,7 @@ class Undistorter:
             "refine": self.refine,
             "mapping_error": self.mapping_error,
             "zero_copy": self.zero_copy,
+            "direct_host": self.direct_host,
             "vector_width": self.vector_width,
             "pixels_per_item": self.pixels_per_item,
             "newton_lattice": self.newton_lattice,

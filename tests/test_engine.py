@@ -816,6 +816,24 @@ def test_interior_round_matches_the_clamped_one(device, monkeypatch, channels):
     assert np.array_equal(fast(img), plain(img))
 
 
+@pytest.mark.parametrize("channels", [1, 3, 4])
+def test_prefetch_changes_no_byte(device, monkeypatch, channels):
+    """The x86 bilinear sampler's software prefetch of the source rows ahead
+    (x86/rows.cl PREFETCH_AHEAD, a hint clamped to the last row) is compiled
+    for uint8 grey, RGB and RGBA and gives the bytes of the kernel without it
+    (-DNO_PREFETCH), on a strong lens whose frame takes the edge paths too."""
+    cal = _strong_calibration()
+    w, h = cal.image_size
+    shape = (h, w) if channels == 1 else (h, w, channels)
+    img = textured(shape, np.uint8, seed=21)
+    fast = Undistorter(cal, channels=channels, refine=1, device=device)
+    require_feature(fast, "prefetch")
+    plain = _built_with(monkeypatch, "-DNO_PREFETCH=1", cal, channels=channels, refine=1,
+                        device=device)
+    assert set(fast.features) - set(plain.features) == {"prefetch"}
+    assert np.array_equal(fast(img), plain(img))
+
+
 def _built_with(monkeypatch, option, *args, **kwargs):
     """An Undistorter whose programs are built with the extra ``option``."""
     real = engine_mod.get_program

@@ -81,6 +81,8 @@ FEATURES = {
                                   "across rows correct the linear interpolation "
                                   "(-DLATTICE_QUAD, chosen by refine='auto' where its measured "
                                   "error is within tolerance)"),
+    "prefetch": (65536, "NO_PREFETCH", "x86 bilinear sampler: each interior group prefetches the "
+                                       "source line PREFETCH_ROWS rows below its taps"),
 }
 
 

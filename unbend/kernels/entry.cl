@@ -308,11 +308,21 @@ __kernel void maps(__global float *restrict map_x, __global float *restrict map_
 #define FEATURE_LATTICE_QUAD 0
 #endif
 
+/* the bilinear sampler's x86 paths that prefetch the source rows ahead (x86/rows.cl) */
+#if defined(X86_PREFETCH) && INTERP == 0 && \
+    (defined(SAMPLER_TAPS_C1) || defined(SAMPLER_TAPS_C3) || \
+     (CHANNELS == 4 && DTYPE == 0 && defined(X86_INTERIOR_ROUND)))
+#define FEATURE_PREFETCH 65536
+#else
+#define FEATURE_PREFETCH 0
+#endif
+
 __kernel void features(__global int *out)
 {
     out[0] = FEATURE_ROW_WINDOWS | FEATURE_WIDE_SAMPLER | FEATURE_WIDE_COORDS | FEATURE_FAST_RECIP |
              FEATURE_LATTICE | FEATURE_ROW_POLY | FEATURE_NEWTON_WRITTEN_OUT | FEATURE_ROW_WORDS |
              FEATURE_GAIN_LATTICE | FEATURE_FLOOR_PS |
              FEATURE_INTERIOR_ROUND | FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS |
-             FEATURE_LATTICE_DENSE | FEATURE_GROUP_PAIRS | FEATURE_LATTICE_QUAD;
+             FEATURE_LATTICE_DENSE | FEATURE_GROUP_PAIRS | FEATURE_LATTICE_QUAD |
+             FEATURE_PREFETCH;
 }

@@ -41,7 +41,11 @@
  * 1.2-1.4x the kernel's speed with it, measured on Zen 3).  Each interior
  * group prefetches the cache line PREFETCH_ROWS source rows below its first
  * lane's top tap (clamped to the last row), which the rows below it will
- * read.  A hint: no fault, no effect on any result.  -DNO_PREFETCH: none. */
+ * read; 1.02-1.36x the kernel's speed by format (same-process A/B, 50 lens x
+ * format cases at 1280x960).  The pairs of groups and uint8 RGBA also prefetch,
+ * for writing, their output two rows below (PREFETCH_OUT): 1.00-1.13x more on
+ * float32 and uint16 grey, neutral on uint8.  Hints: no fault, no effect on any
+ * result.  -DNO_PREFETCH: none. */
 #if !defined(NO_PREFETCH) && defined(__has_builtin)
 #if __has_builtin(__builtin_prefetch)
 #define X86_PREFETCH 1
@@ -54,8 +58,11 @@
 /* the line at column x (in pix_t) of source row y + PREFETCH_ROWS, rows `pitch` apart */
 #define PREFETCH_AHEAD(x, y, pitch)                                                         \
     __builtin_prefetch(src + ((y) + PREFETCH_ROWS < H ? (y) + PREFETCH_ROWS : H - 1) * (pitch) + (x))
+/* the line of the output two rows below q (rows `pitch` apart), for writing */
+#define PREFETCH_OUT(q, pitch) __builtin_prefetch((q) + 2 * (pitch), 1)
 #else
 #define PREFETCH_AHEAD(x, y, pitch)
+#define PREFETCH_OUT(q, pitch)
 #endif
 
 #ifdef ROW_PSHUFB
@@ -286,6 +293,7 @@ INLINE int x86_interior_rgba(__global const pix_t *restrict src, __global pix_t 
     const vi I0 = (y0 * W + cx) * 4;
     const int rs = W * 4;
     PREFETCH_AHEAD(LANE(cx, 0) * 4, LANE(y0, 0), rs);
+    PREFETCH_OUT(q, rs);
 #define PIXPAIR(p) convert_float8((uchar8)(*(__global const uchar4 *)(p), \
                                            *(__global const uchar4 *)((p) + 4)))
 #define LANE_PAIR(j, i0, i1)                                                            \
@@ -501,6 +509,10 @@ INLINE int x86_pair(__global const pix_t *restrict src, __global pix_t *restrict
     ROW_WINDOW_VARS_K(1)
     PREFETCH_AHEAD(wxlo0, wylo0, W);
     PREFETCH_AHEAD(wxlo1, wylo1, W);
+    PREFETCH_OUT(q0, W);
+#if DTYPE == 2
+    PREFETCH_OUT(q1, W);
+#endif
 #ifdef X86_SHORT_WINDOW
     if (ROW_WINDOW_FITS_K(0, 7u, 9) & ROW_WINDOW_FITS_K(1, 7u, 9)) {
         PAIR_LERP(0, x86_short_taps_c1) PAIR_LERP(1, x86_short_taps_c1)

@@ -138,6 +138,10 @@ USE_ZERO_COPY = True
 #: 0.15-0.26 ms less a call (map, unmap and their completions).  Other runtimes
 #: map.  False: map everywhere.
 SKIP_MAP_ON_POCL_CPU = True
+#: the name prefixes of PoCL's devices that run on this host's CPU and share its
+#: memory (PoCL names its devices after the driver: "pthread-AMD EPYC"); other PoCL
+#: CPU devices (a remote one) map as other runtimes do
+POCL_HOST_DRIVERS = ("pthread", "basic", "cpu", "tbb")
 #: Integrated GPUs (host-unified memory, not CPU devices) take the copy path:
 #: zero copy is measured faster on CPU devices (PoCL, above) only; on an
 #: integrated GPU a CL_MEM_USE_HOST_PTR buffer may be copied or left uncached
@@ -468,7 +472,8 @@ class Undistorter:
         #: whether the zero-copy path waits for the kernel alone, without mapping
         #: the result (SKIP_MAP_ON_POCL_CPU)
         self.direct_host = bool(self.zero_copy and self._cpu and SKIP_MAP_ON_POCL_CPU
-                                and is_pocl(self.device))
+                                and is_pocl(self.device)
+                                and self.device.name.strip().lower().startswith(POCL_HOST_DRIVERS))
         #: whether the CPU add-ons were joined (CPU devices, not portable);
         #: vector_width: output pixels per vector (the kernel's VW); pixels_per_item
         #: (PPW): on CPUs (8 lanes) 64, where the Newton steps run on a lattice of

@@ -50,10 +50,7 @@ DISTS = {
 VARIANTS = ["K", (0.0, False), (1.0, True)]
 #: the variant the image tests use for each model (every variant is covered)
 IMAGE_VARIANT = {4: "K", 5: (0.0, False), 8: (1.0, True), 12: "K", 14: (0.0, False)}
-#: the engine's bound for OpenCV calibrations: refine="auto" puts the source
-#: positions on a lattice where its measured worst case is within it (at 640x480
-#: too), per pixel they are within float32 rounding of the float64 maps
-MAP_TOL_PX = engine_mod.DIRECT_LATTICE_TOLERANCE_PX
+MAP_TOL_PX = 1e-3
 
 
 def _vid(v) -> str:
@@ -163,11 +160,8 @@ def test_other_pixel_types(device, dtype, channels):
     budget = 2 * step * u.mapping_error["max_px"]          # |grad| <= 2 steps per px (diagonal)
     cx, cy = cv2_maps(u.opencv, SIZE)
     want = cv2.remap(img, cx, cy, cv2.INTER_LINEAR)
-    # the kernel samples at u + b (its offset form), the maps store that sum in float32:
-    # up to half a float32 ulp of the largest coordinate apart
-    own_budget = 2 * step * float(np.spacing(np.float32(max(SIZE)))) / 2
     if np.dtype(dtype).kind == "u":
-        assert max_lsb(got, own) <= 1 + own_budget
+        assert max_lsb(got, own) <= 1
         assert max_lsb(got, ref) <= 1 + budget
         assert max_lsb(got, want) <= 1 + 2 * budget      # cv2's maps: float32 rounding too
     else:

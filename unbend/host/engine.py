@@ -134,9 +134,9 @@ USE_ZERO_COPY = True
 #: buffer's device storage is the host array itself (pocl_driver_alloc_mem_obj:
 #: the device pointer is the buffer's host pointer), so the kernel writes the
 #: caller's array in place and the map, a no-op there, is skipped: the call waits
-#: for the kernel's event alone.  Measured at 1280x960 with cv2.remap interleaved:
-#: 0.15-0.26 ms less a call (map, unmap and their completions).  Other runtimes
-#: map.  False: map everywhere.
+#: for the kernel's event alone.  Measured with cv2.remap interleaved (1280x960 grey
+#: and RGBA, 800x600 RGB, 1080p float32 grey): 0.14-0.26 ms less a call (map, unmap
+#: and their completions).  Other runtimes map.  False: map everywhere.
 SKIP_MAP_ON_POCL_CPU = True
 #: the name prefixes of PoCL's devices that run on this host's CPU and share its
 #: memory (PoCL names its devices after the driver: "pthread-AMD EPYC"); other PoCL

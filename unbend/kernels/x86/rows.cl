@@ -36,13 +36,14 @@
 /* Software prefetch of the source rows ahead.  A work item samples its 64
  * columns row after row (16 rows: entry.cl), so its source reads step down
  * the image in short runs of each of some 18 rows, which the hardware
- * prefetchers do not follow; the L2 misses of the source, not the
- * arithmetic, were what held the 8-lane sampler back (uint8 RGBA at 1080p:
- * 1.2-1.4x the kernel's speed with it, measured on Zen 3).  Each interior
- * group prefetches the cache line PREFETCH_ROWS source rows below its first
- * lane's top tap (clamped to the last row), which the rows below it will
- * read; 1.02-1.36x the kernel's speed by format (same-process A/B, 50 lens x
- * format cases at 1280x960).  The pairs of groups and uint8 RGBA also prefetch,
+ * prefetchers do not follow: the source's L2 misses held the 8-lane sampler
+ * back as much as its arithmetic (uint8 RGBA at 1080p: 1.2-1.4x the kernel's
+ * speed with the prefetch, measured on Zen 3).  Each group the row windows
+ * test (and each interior uint8 RGBA group) prefetches the cache line
+ * PREFETCH_ROWS source rows below its first lane's top tap (the row clamped
+ * to the last), which the rows below it will read: medians by format 1.00x
+ * (uint8 grey) to 1.15x (uint8 RGBA) the kernel's speed (same-process A/B,
+ * 50 lens x format cases at 1280x960).  The pairs of groups and uint8 RGBA also prefetch,
  * for writing, their output two rows below (PREFETCH_OUT): 1.00-1.13x more on
  * float32 and uint16 grey, neutral on uint8.  Hints: no fault, no effect on any
  * result.  -DNO_PREFETCH: none. */

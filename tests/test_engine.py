@@ -1044,6 +1044,45 @@ def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens, rows, 
     assert u.mapping_error["max_px"] <= 0.01
 
 
+
+def test_auto_rules_out_candidates_by_their_float64_twin(device, monkeypatch):
+    """refine='auto' does not build a candidate whose float64 twin (the same
+    closed form, Newton steps and lattice in NumPy) misses the tolerance by
+    more than PRESCREEN_FACTOR.  The twin's worst case equals the one the
+    kernel's own maps are measured at, within float32 rounding, with the
+    lattice auto chose and per pixel (-DNO_LATTICE); and auto chooses the same steps, lattice and error as it does
+    without the twin, in fewer builds (the wide lens with the conic gain: 2
+    steps, so 0 and 1 are ruled out)."""
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    cal = suite_calibration("wide-conic", (1024, 190))
+    measured = []
+    real = Undistorter._measure
+    monkeypatch.setattr(Undistorter, "_measure", lambda self, prg, r: measured.append(
+        (tuple(self._extra_options), r)) or real(self, prg, r))
+    monkeypatch.setattr(engine_mod, "_auto_cache", {})
+    u = Undistorter(cal, device=device)
+    if u.pixels_per_item != 64:
+        pytest.skip("the lattice layout is for CPU devices")
+    chosen, err, tried = list(u._extra_options), u.mapping_error, list(measured)
+    assert u.refine == 2 and chosen, (u.refine, chosen)
+    for opts in (chosen, ["-DNO_LATTICE=1"]):
+        u._extra_options = list(opts)
+        for r in (0, 2):
+            twin = u._twin_max_error(r)
+            got = real(u, u._build(r, image=False), r)["max_px"]
+            assert abs(twin - got) <= 3e-4 + 0.02 * got, (opts, r, twin, got)
+            if r == 0:
+                assert u._rules_out(0, engine_mod.REFINE_TOLERANCE_PX) is not None
+    u._extra_options = chosen
+    monkeypatch.setattr(engine_mod, "_auto_cache", {})
+    monkeypatch.setattr(engine_mod, "PRESCREEN_FACTOR", float("inf"))
+    measured.clear()
+    v = Undistorter(cal, device=device)
+    assert (v.refine, v._extra_options, v.mapping_error) == (u.refine, chosen, err)
+    assert len(tried) < len(measured), (tried, measured)
+
+
 _CW16_SCRIPT = r"""
 import json, sys
 import numpy as np

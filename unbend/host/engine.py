@@ -44,7 +44,8 @@ import threading
 import numpy as np
 
 from ..calib.model import BrownModel
-from ..calib.reference import CHECK_PIXELS, frame_stride, invert, output_positions
+from ..calib.inverse import refine_newton
+from ..calib.reference import CHECK_PIXELS, frame_stride, invert, lattice_maps, output_positions
 from ..errors import CalibrationError, ImageError, OpenCLError
 from .cache import get_program
 from .context import import_cl, is_pocl, resolve, shares_host_memory
@@ -111,6 +112,24 @@ DIRECT_LATTICE_TOLERANCE_PX = 2.5e-3
 #: at a smaller size bends faster per pixel): on the bench lens, float64,
 #: 4.7e-5 px max at 1920 wide, 7.1e-5 at 1280, 1.1e-4 at 640, 2.8e-4 at 96
 LATTICE_MIN_WIDTH = 1024
+#: refine="auto" does not build a candidate (a Newton step count, a lattice layout)
+#: whose float64 twin misses the tolerance by more than this factor: the same closed
+#: form and steps (inverse.refine_newton), on the same lattice (reference.lattice_maps;
+#: the kernel's maps match it within float32 rounding, 2e-4 px), checked on a subset
+#: of the check pixels (so it can only under-estimate the twin's worst case).  The
+#: kernel's own error differs from its twin's by float32 rounding (far less than the
+#: margin) and, on the lattice layout without the full lattice, by the Newton and gain
+#: lattices' interpolation, which the twin leaves out (it steps at every pixel): 1e-4 px
+#: on the bench lens, 4e-3 px on the wide lens with the conic gain at 1024x190.  That
+#: twin under-estimates, so it rules out only what the kernel misses too.  The choice
+#: is the same (measured on the 10 suite lenses at 640x480 and 1280x960: the same
+#: steps, options and error in every case, in 46 builds instead of 73), without the
+#: builds of programs that would be thrown away (a cold PoCL build and first launch:
+#: 0.5 to 3 s each)
+PRESCREEN_FACTOR = 2.0
+#: the float64 twin runs on at most about this many of the check pixels (the check
+#: grid thinned evenly, its last row and column kept)
+PRESCREEN_PIXELS = 1 << 16
 #: work-group shape (work items along x, rows) on CPU devices (the x extent
 #: adapted per frame, _compute_launch_size)
 LOCAL_SIZE = (16, 4)
@@ -651,6 +670,8 @@ class Undistorter:
                 r = min(errors, key=lambda k: errors[k]["max_px"])
                 for opts in rest:
                     self._extra_options = list(opts)
+                    if self._rules_out(r, REFINE_TOLERANCE_PX) is not None:
+                        continue
                     err = self._measure(self._build(r, image=False), r)
                     if err["max_px"] <= REFINE_TOLERANCE_PX:
                         best, options = (r, err), list(opts)
@@ -699,6 +720,8 @@ class Undistorter:
             hit = (None, [])
             for opts in LATTICE_CANDIDATES:
                 self._extra_options = list(opts)
+                if self._rules_out(0, DIRECT_LATTICE_TOLERANCE_PX) is not None:
+                    continue
                 err = self._measure(self._build(0, image=False), 0)
                 if err["max_px"] <= DIRECT_LATTICE_TOLERANCE_PX and err["unconverged"] == 0:
                     hit = (dict(err), list(opts))
@@ -710,15 +733,82 @@ class Undistorter:
 
     def _auto_steps(self, keep: bool = False):
         """(refine, mapping error): the fewest steps within REFINE_TOLERANCE_PX, else MAX_REFINE's;
-        with ``keep`` also every measured step count's error, ``{refine: error}``."""
+        with ``keep`` also every tried step count's error, ``{refine: error}`` (a step
+        count the float64 twin rules out, _rules_out: the twin's, with ``predicted``).
+        The step count returned is always measured: MAX_REFINE is never ruled out."""
         best, errors = None, {}
         for r in range(MAX_REFINE + 1):
+            if r < MAX_REFINE:
+                twin = self._rules_out(r, REFINE_TOLERANCE_PX)
+                if twin is not None:
+                    errors[r] = twin
+                    continue
             err = self._measure(self._build(r, image=False), r)
             best = (r, err)
             errors[r] = err
             if err["max_px"] <= REFINE_TOLERANCE_PX:
                 break
         return (best, errors) if keep else best
+
+    def _rules_out(self, refine: int, tolerance: float):
+        """The float64 twin's error (``{"max_px", "refine", "predicted": True}``)
+        where it rules out ``refine`` steps with the current extra build options,
+        i.e. its worst case exceeds PRESCREEN_FACTOR * ``tolerance``; else None."""
+        twin = self._twin_max_error(refine)
+        if twin is None or not twin > PRESCREEN_FACTOR * tolerance:   # NaN: not ruled out
+            return None
+        return {"max_px": twin, "refine": int(refine), "predicted": True}
+
+    def _twin_max_error(self, refine: int):
+        """Worst-case distance (source pixels) between the float64 twin of the
+        kernel that the current extra options and ``refine`` build, and the
+        exact inverse, on a subset of the check pixels (PRESCREEN_PIXELS; inf
+        where the twin is not finite).  The twin: the closed form and
+        ``refine`` Newton steps (inverse.refine_newton) at each pixel, or with
+        -DLATTICE_FULL at the lattice points and interpolated as the kernel
+        does (reference.lattice_maps).  None where there is none: an OpenCV
+        calibration's per-pixel kernel (exact), or a lattice that does not
+        fit the frame."""
+        stride = _check_stride(self.size)
+        opts = dict((o[2:] + "=1").split("=")[:2] for o in self._extra_options
+                    if o.startswith("-D"))
+        full = opts.get("LATTICE_FULL", "0") != "0"
+        if self.opencv is not None:
+            if not full:
+                return None
+            rx, ry, ok = _reference_opencv(self.opencv, self.size, stride)
+            source_at = self.opencv.distort
+        else:
+            rx, ry, ok = _reference(self.forward, self.inverse, self.size, self.scale, stride)
+            c, s = self.forward.centre, self.scale
+
+            def source_at(qx, qy):
+                px, py = c[0] + (qx - c[0]) / s, c[1] + (qy - c[1]) / s
+                x, y = self.inverse.apply(px, py)
+                return refine_newton(self.forward, px, py, x, y, refine)
+        h, w = rx.shape
+        k = max(1, int(np.sqrt(rx.size / PRESCREEN_PIXELS)))
+        iy = np.unique(np.r_[np.arange(0, h, k), h - 1])
+        ix = np.unique(np.r_[np.arange(0, w, k), w - 1])
+        with np.errstate(all="ignore"):
+            if full:
+                if self.size[0] < self.pixels_per_item:
+                    return None
+                mx, my = lattice_maps(source_at, self.size, self.pixels_per_item,
+                                      points=int(opts.get("LATTICE_POINTS", 16)),
+                                      rows=int(opts.get("LATTICE_ROWS", 1)),
+                                      quad=opts.get("LATTICE_QUAD", "0") != "0")
+                mx = mx[::stride, ::stride][np.ix_(iy, ix)]
+                my = my[::stride, ::stride][np.ix_(iy, ix)]
+            else:
+                qx = (np.arange(w) * stride).astype(np.float64)[ix]
+                qy = (np.arange(h) * stride).astype(np.float64)[iy]
+                mx, my = source_at(*np.meshgrid(qx, qy))
+            e = np.hypot(mx - rx[np.ix_(iy, ix)], my - ry[np.ix_(iy, ix)])
+        e = e[ok[np.ix_(iy, ix)]]
+        if e.size == 0:
+            return None
+        return float(np.where(np.isfinite(e), e, np.inf).max())
 
     def _measure(self, program, refine: int) -> dict:
         """Kernel source positions of ``program`` vs the exact float64 inverse."""

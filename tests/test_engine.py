@@ -1391,4 +1391,14 @@ def test_groups_wholly_outside_the_source_are_the_border_value(device, interpola
     assert groups.mean() > 0.05, groups.mean()              # the path is exercised
     b = np.asarray(bv, dtype)
     assert np.all(got[out] == b) and np.all(ref[out] == b)
+    if interpolation == "nearest":
+        # a position within float32 rounding of a tie (x + 0.5 an integer) may pick
+        # either pixel: the kernel rounds its offset from the pixel, the maps store
+        # the sum (samplers/nearest.cl)
+        tie = np.zeros(got.shape, bool)
+        for m in (mx, my):
+            f = m + 0.5 - np.floor(m + 0.5)
+            tie |= (f < 1e-4) | (f > 1 - 1e-4)
+        assert tie.mean() < 0.01
+        got, ref = np.where(tie, ref, got), ref
     assert_close_to_reference(got, ref, dtype)

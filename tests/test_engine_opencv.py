@@ -50,7 +50,10 @@ DISTS = {
 VARIANTS = ["K", (0.0, False), (1.0, True)]
 #: the variant the image tests use for each model (every variant is covered)
 IMAGE_VARIANT = {4: "K", 5: (0.0, False), 8: (1.0, True), 12: "K", 14: (0.0, False)}
-MAP_TOL_PX = 1e-3
+#: the engine's bound for OpenCV calibrations: refine="auto" puts the source
+#: positions on a lattice where its measured worst case is within it (at 640x480
+#: too), per pixel they are within float32 rounding of the float64 maps
+MAP_TOL_PX = engine_mod.DIRECT_LATTICE_TOLERANCE_PX
 
 
 def _vid(v) -> str:
@@ -98,18 +101,27 @@ def max_lsb(a, b) -> int:
 @pytest.mark.parametrize("variant", VARIANTS, ids=_vid)
 @pytest.mark.parametrize("n", sorted(DISTS))
 def test_maps_match_initUndistortRectifyMap(device, n, variant):
-    u = Undistorter(calibration(n, variant), device=device)
+    """The engine's source positions against cv2.initUndistortRectifyMap's:
+    with refine='auto' (the variant the image tests use; on the lattice where it
+    is within DIRECT_LATTICE_TOLERANCE_PX) within that bound, and with refine=0
+    (the other variants: the model at every pixel) within 1e-3 px (float32
+    rounding; measured at most 1.6e-4 px)."""
+    auto = variant == IMAGE_VARIANT[n]
+    u = Undistorter(calibration(n, variant), refine="auto" if auto else 0, device=device)
     assert u.refine == 0 and u.opencv == model(n, variant) and u.inverse is None
+    tol = MAP_TOL_PX if auto else 1e-3
+    if not auto:
+        assert not set(u.features) & {"lattice_full", "lattice_rows"}, u.features
     mx, my = u.maps()
     cx, cy = cv2_maps(u.opencv, SIZE)
     err = max(np.abs(mx - cx).max(), np.abs(my - cy).max())
-    assert err < MAP_TOL_PX, (n, variant, err)
+    assert err < tol, (n, variant, err)
     # mapping_error: against the float64 OpenCVModel.maps, every pixel
     me = u.mapping_error
     assert me["refine"] == 0 and me["pixels"] == SIZE[0] * SIZE[1] and me["unconverged"] == 0
     fx, fy = u.opencv.maps(SIZE)
     e = np.hypot(mx - fx, my - fy)
-    assert abs(e.max() - me["max_px"]) <= 1e-9 and me["max_px"] < MAP_TOL_PX
+    assert abs(e.max() - me["max_px"]) <= 1e-9 and me["max_px"] < tol
     assert abs(np.sqrt(np.mean(e * e)) - me["rms_px"]) <= 1e-9 + 1e-6 * me["rms_px"]
 
 
@@ -160,8 +172,11 @@ def test_other_pixel_types(device, dtype, channels):
     budget = 2 * step * u.mapping_error["max_px"]          # |grad| <= 2 steps per px (diagonal)
     cx, cy = cv2_maps(u.opencv, SIZE)
     want = cv2.remap(img, cx, cy, cv2.INTER_LINEAR)
+    # the kernel samples at u + b (its offset form), the maps store that sum in float32:
+    # up to half a float32 ulp of the largest coordinate apart
+    own_budget = 2 * step * float(np.spacing(np.float32(max(SIZE)))) / 2
     if np.dtype(dtype).kind == "u":
-        assert max_lsb(got, own) <= 1
+        assert max_lsb(got, own) <= 1 + own_budget
         assert max_lsb(got, ref) <= 1 + budget
         assert max_lsb(got, want) <= 1 + 2 * budget      # cv2's maps: float32 rounding too
     else:

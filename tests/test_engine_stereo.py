@@ -27,6 +27,7 @@ from unbend.calib.opencv_io import opencv_calibration
 from unbend.calib.opencv_model import OpenCVModel
 from unbend.calib.reference import remap_bilinear, to_dtype
 from unbend.cli.main import main
+from unbend.host import engine as engine_mod
 from unbend.host.engine import Undistorter
 from unbend.workflows.stereo import SideBySide, opencv_maps, opencv_stereo_calibration, pair_images
 
@@ -68,8 +69,12 @@ def test_engine_matches_opencvs_map(name):
     assert (~fin).any() == (name == "fisheye-behind")
     km = u.maps()
     e = np.hypot(km[0].astype(float) - maps[0], km[1].astype(float) - maps[1])[fin]
-    assert e.max() < 1e-3, e.max()                      # measured <= 1.6e-4 px
-    assert u.mapping_error["max_px"] < 1e-3
+    # within the engine's bound for OpenCV calibrations (refine="auto" takes a lattice
+    # only where its measured worst case is within it); measured 1.4e-3 to 2.3e-3 px
+    # on the lattice at 640x480, 1.6e-4 px per pixel
+    tol = engine_mod.DIRECT_LATTICE_TOLERANCE_PX
+    assert e.max() < tol, e.max()
+    assert u.mapping_error["max_px"] < tol
     assert u.info()["model"] == m.kind
     img = noise((SIZE[1], SIZE[0]))
     assert _lsb(u(img), img, maps) <= 1                 # uniform noise: the worst case

@@ -108,10 +108,16 @@ LATTICE_CANDIDATES = (FULL_LATTICE_2D_OPTIONS, QUAD_LATTICE_2D_OPTIONS, FULL_LAT
 #: bilinear uint8 sample by at most 255 (|ex| + |ey|) <= 255 sqrt(2) e, under 0.9 LSB
 #: for e <= 2.5e-3 px, so the two round at most 1 apart
 DIRECT_LATTICE_TOLERANCE_PX = 2.5e-3
-#: the lattice's interpolation error grows as the frame shrinks (the same lens
-#: at a smaller size bends faster per pixel): on the bench lens, float64,
-#: 4.7e-5 px max at 1920 wide, 7.1e-5 at 1280, 1.1e-4 at 640, 2.8e-4 at 96
-LATTICE_MIN_WIDTH = 1024
+#: CPU frames at least this wide take the lattice layout (64 pixels per work
+#: item).  The lattice's interpolation error grows as the frame shrinks (the same
+#: lens at a smaller size bends faster per pixel): on the bench lens, float64,
+#: 4.7e-5 px max at 1920 wide, 7.1e-5 at 1280, 1.1e-4 at 640, 2.8e-4 at 96 for the
+#: Newton steps' lattice, far inside REFINE_TOLERANCE_PX; refine="auto" measures
+#: the full lattices' error over the frame before it takes one.  Measured at
+#: 640x480 (10 lenses, gray8 and rgb8): with the lattice layout 0.79-1.54x
+#: cv2.remap e2e (median 1.08x), per pixel (the former bound of 1024) 0.22-1.33x
+#: (median 0.57x)
+LATTICE_MIN_WIDTH = 256
 #: refine="auto" does not build a candidate (a Newton step count, a lattice layout)
 #: whose float64 twin misses the tolerance by more than this factor: the same closed
 #: form and steps (inverse.refine_newton), on the same lattice (reference.lattice_maps;

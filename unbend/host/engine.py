@@ -374,7 +374,10 @@ class Undistorter:
         within 0.01 px is kept (the ``lattice_rows`` / ``lattice_full`` /
         ``lattice_quad`` / ``lattice_dense`` features).  That is faster, and
         uses more of the tolerance (bench lens at 1280x960: 1.2e-3 px
-        against 1.6e-4 px per pixel).  An explicit count evaluates the closed
+        against 1.6e-4 px per pixel).  A candidate whose float64 twin (the
+        same steps and lattice in NumPy) misses the tolerance by more than
+        PRESCREEN_FACTOR is not built at all; the one kept is always built
+        and measured.  An explicit count evaluates the closed
         form at every pixel; the same figure is then measured lazily, on
         first access of :attr:`mapping_error`.  OpenCV calibrations:
         ``"auto"`` or 0 (the closed form is exact; :attr:`mapping_error` is

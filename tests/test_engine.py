@@ -211,15 +211,38 @@ def test_auto_refine_picks_fewest_steps(device, lens, framing):
         assert u.refine >= 1           # the closed form alone misses 0.01 px on this lens
 
 
-def test_auto_refine_warns_when_two_steps_miss(device, caplog):
+def test_auto_refine_warns_when_the_most_steps_miss(device, caplog):
     strong = _lens("strong")
-    bad = Calibration((W, H), strong, inverse=BrownModel(strong.centre, (0.0,), ()),
+    # an inverse with K1 of the wrong sign (the strong lens's is 4e-5 px^-2, the
+    # inverse's about -4e-5): 0.31 px off after 4 steps in float64
+    bad = Calibration((W, H), strong, inverse=BrownModel(strong.centre, (8e-5,), ()),
                       domain={"framing": "same", "scale": 1.0})
     with caplog.at_level(logging.WARNING, logger="unbend.host.engine"):
         u = Undistorter(bad, device=device)
-    assert u.refine == 2
+    assert u.refine == engine_mod.MAX_REFINE
     assert u.mapping_error["max_px"] > engine_mod.REFINE_TOLERANCE_PX
     assert any("Newton steps" in r.getMessage() for r in caplog.records)
+
+
+def test_auto_refine_takes_more_steps_for_a_wide_lens_framed_to_fit(device):
+    """framing='fit' on a wide lens refits the closed form over a wider field,
+    where it is far off (the suite's wide lens, 128x96: 0.46 px after 2 steps
+    in float64); refine='auto' goes on past 2 steps until the kernel is within
+    the tolerance, rather than keeping 2 with a warning."""
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    u = Undistorter(suite_calibration("wide", (128, 96)), framing="fit", device=device)
+    assert u.scale < 0.5
+    assert u._twin_max_error(2) > 10 * engine_mod.REFINE_TOLERANCE_PX
+    assert 3 <= u.refine <= engine_mod.MAX_REFINE
+    assert u.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
+
+
+def test_cli_refine_steps_follow_the_engine():
+    """--refine takes exactly the step counts the engine does (0..MAX_REFINE)."""
+    from unbend.cli.correct import REFINE_STEPS
+
+    assert REFINE_STEPS == tuple(str(i) for i in range(engine_mod.MAX_REFINE + 1))
 
 
 def test_refit_beats_extrapolation(device):

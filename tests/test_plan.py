@@ -44,8 +44,8 @@ def test_plan_needs_no_opencl(tmp_path):
     ({"border": "wrap"}, "border: expected one of"),
     ({"border_value": 300}, r"border_value: expected a value in \[0, 255\]"),
     ({"border_value": float("nan")}, "border_value: expected a finite number"),
-    ({"refine": 3}, "refine: expected 'auto', 0, 1 or 2"),
-    ({"refine": True}, "refine: expected 'auto', 0, 1 or 2"),
+    ({"refine": 5}, "refine: expected 'auto' or 0 to 4"),
+    ({"refine": True}, "refine: expected 'auto' or 0 to 4"),
     ({"portable": "yes"}, "portable: expected True, False or None"),
 ])
 def test_plan_validates_the_options(kwargs, match):

@@ -8,12 +8,17 @@ import time
 from ._common import Progress, add_device_option, check_output_dir, print_json, remove_if_empty
 
 
+#: the Newton step counts --refine takes (unbend.host.plan.MAX_REFINE, not imported here:
+#: the CLI starts without the engine's modules)
+REFINE_STEPS = ("0", "1", "2", "3", "4")
+
+
 def _refine(s: str):
     if s == "auto":
         return s
-    if s in ("0", "1", "2"):
+    if s in REFINE_STEPS:
         return int(s)
-    raise argparse.ArgumentTypeError(f"expected auto, 0, 1 or 2, got {s!r}")
+    raise argparse.ArgumentTypeError(f"expected auto or 0 to {REFINE_STEPS[-1]}, got {s!r}")
 
 
 def _positive_int(s: str) -> int:
@@ -67,7 +72,7 @@ def add_parser(sub, verb):
     p.add_argument("--interpolation", default="bilinear", choices=("bilinear", "nearest", "bicubic"),
                    help="resampling: bilinear, nearest (one source pixel, e.g. depth or label "
                         "images) or bicubic (as OpenCV's INTER_CUBIC) (default %(default)s)")
-    p.add_argument("--refine", type=_refine, default="auto", metavar="auto|0|1|2",
+    p.add_argument("--refine", type=_refine, default="auto", metavar="auto|0..4",
                    help="Newton steps after the closed-form inverse (default auto: the fewest "
                         "within 0.01 px)")
     add_device_option(p)

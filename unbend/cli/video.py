@@ -68,7 +68,7 @@ def add_parser(sub, verb):
     p.add_argument("--interpolation", default="bilinear", choices=("bilinear", "nearest", "bicubic"),
                    help="resampling: bilinear, nearest (one source pixel, e.g. depth or label "
                         "images) or bicubic (as OpenCV's INTER_CUBIC) (default %(default)s)")
-    p.add_argument("--refine", type=_refine, default="auto", metavar="auto|0|1|2",
+    p.add_argument("--refine", type=_refine, default="auto", metavar="auto|0..4",
                    help="Newton steps after the closed-form inverse (default auto)")
     add_device_option(p)
     p.add_argument("--rescale", action="store_true",

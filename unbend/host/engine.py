@@ -357,13 +357,13 @@ class Undistorter:
         ``reference.remap_bilinear`` / ``remap_nearest`` / ``remap_bicubic``.
         The CPU fast paths (``unbend/kernels/x86``) serve bilinear; nearest
         and bicubic run the portable samplers.
-    refine : ``"auto"`` or 0, 1, 2 Newton steps on the forward model after
-        the closed-form inverse.  ``"auto"`` builds the kernel with 0, then 1,
-        then 2 steps and keeps the first whose source positions, computed by
+    refine : ``"auto"`` or 0 to 4 (MAX_REFINE) Newton steps on the forward
+        model after the closed-form inverse.  ``"auto"`` builds the kernel with
+        0, then 1, 2, ... steps and keeps the first whose source positions, computed by
         the kernel itself (:meth:`maps`), are within 0.01 px (worst case) of
         the exact float64 inverse (``reference.invert``) over the output
         frame -- every pixel for frames up to 4 MP (4 * 1024**2), every
-        ``stride``-th row and column beyond; if even 2 steps miss it uses 2
+        ``stride``-th row and column beyond; if even 4 steps miss it uses 4
         and logs a warning.  On CPU frames at least LATTICE_MIN_WIDTH wide and
         a multiple of 64, ``"auto"`` first tries the whole source position on
         a lattice (16 points per 64 pixels, on every 4th row and blended
@@ -668,7 +668,7 @@ class Undistorter:
             # Only on frames a whole number of work items wide: elsewhere the last
             # item of a row is moved back over its neighbour's pixels, and two
             # lattices would write (slightly) different values there
-            # two-dimensional first, with 0, 1, 2 steps; then the row lattice,
+            # two-dimensional first, with 0, 1, 2, ... steps; then the row lattice,
             # only with the step count that came closest (one build, not three)
             first, *rest = LATTICE_CANDIDATES
             self._extra_options = list(first)

@@ -46,7 +46,10 @@ CHANNELS = (1, 3, 4)
 BORDERS = {"constant": 0, "replicate": 1}
 #: interpolation modes -> the kernel's INTERP macro (kernels/samplers/)
 INTERPOLATIONS = {"bilinear": 0, "nearest": 1, "bicubic": 2}
-MAX_REFINE = 2
+#: the most Newton steps the kernel takes (refine); refine="auto" takes the fewest within
+#: the tolerance: wide lenses with framing="fit" need 3 or 4 (their closed form is fitted
+#: over a wider field), most lenses 0 to 2
+MAX_REFINE = 4
 #: radial and tangential terms the kernel takes per model
 MAX_TERMS = 9
 #: calibration model kinds -> the kernel's INVERSE_KIND (kernels/models/)
@@ -122,7 +125,7 @@ class UndistortPlan:
                 fail("border_value", f"a value in [{info.min}, {info.max}] for {dt.name}",
                      border_value)
         if refine != "auto" and (isinstance(refine, bool) or refine not in range(MAX_REFINE + 1)):
-            fail("refine", "'auto', 0, 1 or 2", refine)
+            fail("refine", f"'auto' or 0 to {MAX_REFINE}", refine)
         if portable is None:
             portable = _portable_from_env()
         elif not isinstance(portable, bool):

@@ -31,7 +31,7 @@
 #define CHANNELS 1           /* 1, 3 or 4, interleaved */
 #endif
 #ifndef REFINE
-#define REFINE 0             /* Newton steps on the forward model: 0, 1, 2 */
+#define REFINE 0             /* Newton steps on the forward model: 0 to 4 */
 #endif
 #ifndef VW
 #define VW 1                 /* output pixels per sampler call (one vector), along x: 1, 4 or 8

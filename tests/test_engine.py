@@ -419,7 +419,7 @@ def test_bad_out(device):
     ({"framing": "zoom"}, "framing"), ({"border": "wrap"}, "border"),
     ({"border_value": float("nan")}, "border_value"),
     ({"border_value": 300, "dtype": np.uint8}, "border_value"),   # (no dtype: the first image's)
-    ({"refine": 3}, "refine"), ({"refine": True}, "refine"), ({"refine": "2"}, "refine"),
+    ({"refine": 5}, "refine"), ({"refine": True}, "refine"), ({"refine": "2"}, "refine"),
 ])
 def test_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):

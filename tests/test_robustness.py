@@ -221,7 +221,7 @@ def test_accepted_extreme_files_never_put_unvalidated_values_in_kernels(
         assert isinstance(e, UnbendError) or "expected" in str(e), e
         tally("calibration extremes", tried=1, rejected_by_engine=1)
         return
-    assert np.isfinite(u.scale) and u.refine in (0, 1, 2)
+    assert np.isfinite(u.scale) and u.refine in range(engine_mod.MAX_REFINE + 1)
     tally("calibration extremes", tried=1, built=1)
 
 

@@ -133,6 +133,10 @@ LATTICE_MIN_WIDTH = 256
 #: builds of programs that would be thrown away (a cold PoCL build and first launch:
 #: 0.5 to 3 s each)
 PRESCREEN_FACTOR = 2.0
+#: a lattice candidate that missed the tolerance with some steps is not built with more
+#: where its twin is no better than this share of the measured error: the lattice's
+#: interpolation error, not the steps', is what misses there
+PRESCREEN_NO_GAIN = 0.9
 #: the float64 twin runs on at most about this many of the check pixels (the check
 #: grid thinned evenly, its last row and column kept)
 PRESCREEN_PIXELS = 1 << 16
@@ -668,23 +672,17 @@ class Undistorter:
             # Only on frames a whole number of work items wide: elsewhere the last
             # item of a row is moved back over its neighbour's pixels, and two
             # lattices would write (slightly) different values there
-            # two-dimensional first, with 0, 1, 2, ... steps; then the row lattice,
-            # only with the step count that came closest (one build, not three)
-            first, *rest = LATTICE_CANDIDATES
-            self._extra_options = list(first)
-            cand, errors = self._auto_steps(keep=True)
-            if cand[1]["max_px"] <= REFINE_TOLERANCE_PX:
-                best, options = cand, list(first)
-            else:
-                r = min(errors, key=lambda k: errors[k]["max_px"])
-                for opts in rest:
-                    self._extra_options = list(opts)
-                    if self._rules_out(r, REFINE_TOLERANCE_PX) is not None:
-                        continue
-                    err = self._measure(self._build(r, image=False), r)
-                    if err["max_px"] <= REFINE_TOLERANCE_PX:
-                        best, options = (r, err), list(opts)
-                        break
+            # in LATTICE_CANDIDATES' order, each with the fewest steps within the
+            # tolerance (0, 1, 2, ...: a lattice's interpolation error and the steps'
+            # add up, so a denser lattice may need more steps than a coarser one
+            # came closest with); a candidate is built only where its float64 twin
+            # allows (_auto_steps(last=False))
+            for opts in LATTICE_CANDIDATES:
+                self._extra_options = list(opts)
+                cand = self._auto_steps(last=False)
+                if cand is not None and cand[1]["max_px"] <= REFINE_TOLERANCE_PX:
+                    best, options = cand, list(opts)
+                    break
             self._extra_options = []
         if best is None:
             best, options = self._auto_steps(), []
@@ -740,31 +738,38 @@ class Undistorter:
         self._extra_options = list(hit[1])
         return None if hit[0] is None else dict(hit[0])
 
-    def _auto_steps(self, keep: bool = False):
-        """(refine, mapping error): the fewest steps within REFINE_TOLERANCE_PX, else MAX_REFINE's;
-        with ``keep`` also every tried step count's error, ``{refine: error}`` (a step
-        count the float64 twin rules out, _rules_out: the twin's, with ``predicted``).
-        The step count returned is always measured: MAX_REFINE is never ruled out."""
-        best, errors = None, {}
+    def _auto_steps(self, last: bool = True):
+        """(refine, mapping error) with the current extra options: the fewest steps
+        within REFINE_TOLERANCE_PX, else the last measured (MAX_REFINE's).  A step
+        count the float64 twin rules out (_rules_out) is not built.  With ``last``
+        MAX_REFINE never is, so the result is always measured; without it (a lattice
+        candidate, kept only within the tolerance) MAX_REFINE may be ruled out too,
+        and so is a step count whose twin is no better than PRESCREEN_NO_GAIN times
+        the error the kernel measured with fewer steps (the lattice's interpolation,
+        not the steps, is what misses): then the result may be None."""
+        best = None
         for r in range(MAX_REFINE + 1):
-            if r < MAX_REFINE:
-                twin = self._rules_out(r, REFINE_TOLERANCE_PX)
-                if twin is not None:
-                    errors[r] = twin
+            if r < MAX_REFINE or not last:
+                floor = None if last or best is None else best[1]["max_px"]
+                if self._rules_out(r, REFINE_TOLERANCE_PX, floor) is not None:
                     continue
             err = self._measure(self._build(r, image=False), r)
             best = (r, err)
-            errors[r] = err
             if err["max_px"] <= REFINE_TOLERANCE_PX:
                 break
-        return (best, errors) if keep else best
+        return best
 
-    def _rules_out(self, refine: int, tolerance: float):
+    def _rules_out(self, refine: int, tolerance: float, floor=None):
         """The float64 twin's error (``{"max_px", "refine", "predicted": True}``)
         where it rules out ``refine`` steps with the current extra build options,
-        i.e. its worst case exceeds PRESCREEN_FACTOR * ``tolerance``; else None."""
+        i.e. its worst case exceeds PRESCREEN_FACTOR * ``tolerance``, or (with
+        ``floor``, the error measured with fewer steps) PRESCREEN_NO_GAIN *
+        ``floor``; else None."""
         twin = self._twin_max_error(refine)
-        if twin is None or not twin > PRESCREEN_FACTOR * tolerance:   # NaN: not ruled out
+        if twin is None or not np.isfinite(PRESCREEN_FACTOR):   # off (a test's comparison)
+            return None
+        if not (twin > PRESCREEN_FACTOR * tolerance                   # NaN: not ruled out
+                or (floor is not None and twin > PRESCREEN_NO_GAIN * floor)):
             return None
         return {"max_px": twin, "refine": int(refine), "predicted": True}
 

@@ -1106,6 +1106,42 @@ def test_auto_rules_out_candidates_by_their_float64_twin(device, monkeypatch):
     assert len(tried) < len(measured), (tried, measured)
 
 
+
+def test_auto_searches_the_steps_for_each_lattice_candidate(device, monkeypatch):
+    """refine='auto' tries each lattice candidate with the fewest steps within the
+    tolerance, building only what the float64 twin does not rule out (more than
+    PRESCREEN_FACTOR times the tolerance, or no better than PRESCREEN_NO_GAIN
+    times the error measured with fewer steps).  The decision alone, on a table
+    of errors shaped like the wide lens framed to fit (the 2-D lattice misses
+    with any steps; the dense 2-D one needs 4): _build, _measure and the twin
+    are replaced, so nothing is compiled here beyond the engine itself."""
+    u = Undistorter(bench_calibration((256, 64)), device=device)
+    if u.pixels_per_item != 64:
+        pytest.skip("the lattice layout is for CPU devices")
+    first, quad, row, dense2d, dense = (tuple(c) for c in engine_mod.LATTICE_CANDIDATES)
+    twin = {first: [9, 3, 0.3, 0.035, 0.035], quad: [9, 3, 0.3, 0.019, 0.0185],
+            row: [9, 3, 0.3, 0.025, 0.025], dense2d: [9, 3, 0.3, 0.031, 0.0057],
+            dense: [9, 3, 0.3, 0.031, 0.0057]}
+    kernel = {quad: {3: 0.02, 4: 0.019}, dense2d: {4: 0.0083}}
+    measured = []
+
+    def measure(program, r):
+        key = tuple(u._extra_options)
+        measured.append((key, r))
+        return {"max_px": kernel[key][r], "rms_px": 0.0, "pixels": 1, "stride": 1,
+                "refine": r, "unconverged": 0}
+
+    monkeypatch.setattr(engine_mod, "_auto_cache", {})
+    monkeypatch.setattr(u, "_build", lambda r, image=True: None)
+    monkeypatch.setattr(u, "_measure", measure)
+    monkeypatch.setattr(u, "_twin_max_error", lambda r: twin[tuple(u._extra_options)][r])
+    r, err = u._auto_refine()
+    assert (r, err["max_px"], u._extra_options) == (4, 0.0083, list(dense2d))
+    # the quadratic lattice: 3 steps built and missed, 4 not (0.0185 > 0.9 * 0.02); the
+    # 2-D and row lattices: nothing built
+    assert measured == [(quad, 3), (dense2d, 4)]
+
+
 _CW16_SCRIPT = r"""
 import json, sys
 import numpy as np

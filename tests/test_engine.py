@@ -1140,6 +1140,15 @@ def test_auto_searches_the_steps_for_each_lattice_candidate(device, monkeypatch)
     # the quadratic lattice: 3 steps built and missed, 4 not (0.0185 > 0.9 * 0.02); the
     # 2-D and row lattices: nothing built
     assert measured == [(quad, 3), (dense2d, 4)]
+    # a twin within the tolerance is always built, even no better than 0.9x the last
+    # measured error (0.0098 > 0.9 * 0.0105)
+    twin[quad][3:] = [0.019, 0.0098]
+    kernel[quad] = {3: 0.0105, 4: 0.0099}
+    measured.clear()
+    monkeypatch.setattr(engine_mod, "_auto_cache", {})
+    r, err = u._auto_refine()
+    assert (r, err["max_px"], u._extra_options) == (4, 0.0099, list(quad))
+    assert measured == [(quad, 3), (quad, 4)]
 
 
 _CW16_SCRIPT = r"""

@@ -134,8 +134,8 @@ LATTICE_MIN_WIDTH = 256
 #: 0.5 to 3 s each)
 PRESCREEN_FACTOR = 2.0
 #: a lattice candidate that missed the tolerance with some steps is not built with more
-#: where its twin is no better than this share of the measured error: the lattice's
-#: interpolation error, not the steps', is what misses there
+#: where its twin misses it too and is no better than this share of the measured error:
+#: the lattice's interpolation error, not the steps', is what misses there
 PRESCREEN_NO_GAIN = 0.9
 #: the float64 twin runs on at most about this many of the check pixels (the check
 #: grid thinned evenly, its last row and column kept)
@@ -763,13 +763,14 @@ class Undistorter:
         """The float64 twin's error (``{"max_px", "refine", "predicted": True}``)
         where it rules out ``refine`` steps with the current extra build options,
         i.e. its worst case exceeds PRESCREEN_FACTOR * ``tolerance``, or (with
-        ``floor``, the error measured with fewer steps) PRESCREEN_NO_GAIN *
-        ``floor``; else None."""
+        ``floor``, the error measured with fewer steps) both ``tolerance`` and
+        PRESCREEN_NO_GAIN * ``floor``; else None (a twin within the tolerance is
+        always built)."""
         twin = self._twin_max_error(refine)
         if twin is None or not np.isfinite(PRESCREEN_FACTOR):   # off (a test's comparison)
             return None
         if not (twin > PRESCREEN_FACTOR * tolerance                   # NaN: not ruled out
-                or (floor is not None and twin > PRESCREEN_NO_GAIN * floor)):
+                or (floor is not None and twin > tolerance and twin > PRESCREEN_NO_GAIN * floor)):
             return None
         return {"max_px": twin, "refine": int(refine), "predicted": True}
 

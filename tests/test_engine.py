@@ -1264,11 +1264,12 @@ def test_auto_refine_leaves_the_lattice_for_a_strong_kinked_gain(device):
     """A strong zero-order gain (a = 0.02: the gain's angle wraps, a kink
     along one ray, where the lattice's interpolation errs) on the wide lens,
     1100x320 (not a whole number of 64-pixel items wide, so the full
-    lattice is not tried): with the lattice even 2 steps miss 0.01 px
-    (measured 0.0103 px at 1024x320 with the gain per pixel and the Newton
-    steps on the lattice), so refine='auto' builds the Newton steps at every
-    pixel too (-DNO_LATTICE) and meets it (measured 8e-5 px).  At 1024x320 it
-    takes the full lattice, whose measured worst case is within 0.01 px."""
+    lattice is not tried): with the Newton steps on the lattice no step count
+    meets 0.01 px (measured at 1100x320: 0.0102 px with 2, 3 and 4 steps and
+    the gain on the lattice, 0.0100 px with the gain per pixel), so
+    refine='auto' builds the Newton steps at every pixel too (-DNO_LATTICE)
+    and meets it (measured 8e-5 px with 2 steps).  At 1024x320 it takes the
+    full lattice, whose measured worst case is within 0.01 px."""
     from unbend.calib.model import Gain
     from unbend.workflows import bench_lenses as BL
 

@@ -224,18 +224,25 @@ def test_auto_refine_warns_when_the_most_steps_miss(device, caplog):
     assert any("Newton steps" in r.getMessage() for r in caplog.records)
 
 
-def test_auto_refine_takes_more_steps_for_a_wide_lens_framed_to_fit(device):
+@pytest.mark.parametrize("size", [(128, 96), (300, 180)])
+def test_auto_refine_takes_more_steps_for_a_wide_lens_framed_to_fit(device, size):
     """framing='fit' on a wide lens refits the closed form over a wider field,
     where it is far off (the suite's wide lens, 128x96: 0.46 px after 2 steps
     in float64); refine='auto' goes on past 2 steps until the kernel is within
-    the tolerance, rather than keeping 2 with a warning."""
+    the tolerance, rather than keeping 2 with a warning.  At 300x180 (the
+    lattice layout; not a whole number of 64-pixel items wide, so no full
+    lattice) the Newton correction is too large to interpolate (measured 0.41
+    px with 4 steps on the lattice), so auto takes the steps at every pixel
+    (-DNO_LATTICE, measured 5e-5 px), gain or no gain."""
     from unbend.workflows.bench_lenses import suite_calibration
 
-    u = Undistorter(suite_calibration("wide", (128, 96)), framing="fit", device=device)
+    u = Undistorter(suite_calibration("wide", size), framing="fit", device=device)
     assert u.scale < 0.5
     assert u._twin_max_error(2) > 10 * engine_mod.REFINE_TOLERANCE_PX
     assert 3 <= u.refine <= engine_mod.MAX_REFINE
     assert u.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
+    if u.pixels_per_item == 64:
+        assert u._extra_options == ["-DNO_LATTICE=1"] and "lattice" not in u.features
 
 
 def test_cli_refine_steps_follow_the_engine():

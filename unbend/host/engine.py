@@ -687,13 +687,14 @@ class Undistorter:
         if best is None:
             best, options = self._auto_steps(), []
         inv_gain = getattr(getattr(self.inverse, "gain", None), "kind", "none")  # fisheye: none
-        if not options and self.inverse is not None and self.pixels_per_item == 64 and (
-                inv_gain != "none" or self.forward.gain.kind != "none"):
-            # the lattice (kernels/lattice.cl) interpolates the gain's share and
-            # the Newton correction; a strong gain with a kink (zero- and
-            # first-order wrap their angle) may miss the tolerance there: then
-            # the gain at every pixel, then the Newton steps too
-            for extra in (["-DNO_GAIN_LATTICE=1"], ["-DNO_LATTICE=1"]):
+        gain = inv_gain != "none" or self.forward.gain.kind != "none"
+        if not options and self.inverse is not None and self.pixels_per_item == 64:
+            # the lattice (kernels/lattice.cl) interpolates the Newton correction and
+            # the gain's share; a strong gain with a kink (zero- and first-order wrap
+            # their angle) may miss the tolerance there, and so may a correction too
+            # large to interpolate (a wide lens framed to fit: its closed form is tens
+            # of pixels off): then the gain at every pixel, then the Newton steps too
+            for extra in ([["-DNO_GAIN_LATTICE=1"]] if gain else []) + [["-DNO_LATTICE=1"]]:
                 if best[1]["max_px"] <= REFINE_TOLERANCE_PX:
                     break
                 self._extra_options = extra
@@ -702,9 +703,9 @@ class Undistorter:
                     best, options = cand, extra
         self._extra_options = list(options)
         if best[1]["max_px"] > REFINE_TOLERANCE_PX:
-            log.warning("refine='auto': even %d Newton steps leave a worst-case mapping error of "
-                        "%.3g px (> %g px) over the output frame; using %d", MAX_REFINE,
-                        best[1]["max_px"], REFINE_TOLERANCE_PX, MAX_REFINE)
+            log.warning("refine='auto': no build within %d Newton steps meets the tolerance: a "
+                        "worst-case mapping error of %.3g px (> %g px) over the output frame "
+                        "with %d", MAX_REFINE, best[1]["max_px"], REFINE_TOLERANCE_PX, best[0])
         with _auto_lock:
             _auto_cache[key] = (best[0], dict(best[1]), list(self._extra_options))
         return best

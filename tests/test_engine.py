@@ -1103,7 +1103,7 @@ def test_auto_rules_out_candidates_by_their_float64_twin(device, monkeypatch):
             got = real(u, u._build(r, image=False), r)["max_px"]
             assert abs(twin - got) <= 3e-4 + 0.02 * got, (opts, r, twin, got)
             if r == 0:
-                assert u._rules_out(0, engine_mod.REFINE_TOLERANCE_PX) is not None
+                assert u._rules_out(0, engine_mod.REFINE_TOLERANCE_PX)
     u._extra_options = chosen
     monkeypatch.setattr(engine_mod, "_auto_cache", {})
     monkeypatch.setattr(engine_mod, "PRESCREEN_FACTOR", float("inf"))

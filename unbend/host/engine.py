@@ -728,7 +728,7 @@ class Undistorter:
             hit = (None, [])
             for opts in LATTICE_CANDIDATES:
                 self._extra_options = list(opts)
-                if self._rules_out(0, DIRECT_LATTICE_TOLERANCE_PX) is not None:
+                if self._rules_out(0, DIRECT_LATTICE_TOLERANCE_PX):
                     continue
                 err = self._measure(self._build(0, image=False), 0)
                 if err["max_px"] <= DIRECT_LATTICE_TOLERANCE_PX and err["unconverged"] == 0:
@@ -752,7 +752,7 @@ class Undistorter:
         for r in range(MAX_REFINE + 1):
             if r < MAX_REFINE or not last:
                 floor = None if last or best is None else best[1]["max_px"]
-                if self._rules_out(r, REFINE_TOLERANCE_PX, floor) is not None:
+                if self._rules_out(r, REFINE_TOLERANCE_PX, floor):
                     continue
             err = self._measure(self._build(r, image=False), r)
             best = (r, err)
@@ -760,20 +760,19 @@ class Undistorter:
                 break
         return best
 
-    def _rules_out(self, refine: int, tolerance: float, floor=None):
-        """The float64 twin's error (``{"max_px", "refine", "predicted": True}``)
-        where it rules out ``refine`` steps with the current extra build options,
-        i.e. its worst case exceeds PRESCREEN_FACTOR * ``tolerance``, or (with
-        ``floor``, the error measured with fewer steps) both ``tolerance`` and
-        PRESCREEN_NO_GAIN * ``floor``; else None (a twin within the tolerance is
-        always built)."""
+    def _rules_out(self, refine: int, tolerance: float, floor=None) -> bool:
+        """Whether the float64 twin rules out ``refine`` steps with the current
+        extra build options: its worst case exceeds PRESCREEN_FACTOR *
+        ``tolerance``, or (with ``floor``, the error measured with fewer steps)
+        both ``tolerance`` and PRESCREEN_NO_GAIN * ``floor`` (a twin within the
+        tolerance is always built).  Never where there is no twin, nor with
+        PRESCREEN_FACTOR infinite (off: a test's comparison)."""
         twin = self._twin_max_error(refine)
-        if twin is None or not np.isfinite(PRESCREEN_FACTOR):   # off (a test's comparison)
-            return None
-        if not (twin > PRESCREEN_FACTOR * tolerance                   # NaN: not ruled out
-                or (floor is not None and twin > tolerance and twin > PRESCREEN_NO_GAIN * floor)):
-            return None
-        return {"max_px": twin, "refine": int(refine), "predicted": True}
+        if twin is None or not np.isfinite(PRESCREEN_FACTOR):
+            return False
+        return bool(twin > PRESCREEN_FACTOR * tolerance                  # NaN: not ruled out
+                    or (floor is not None and twin > tolerance
+                        and twin > PRESCREEN_NO_GAIN * floor))
 
     def _twin_max_error(self, refine: int):
         """Worst-case distance (source pixels) between the float64 twin of the

@@ -336,3 +336,27 @@ def test_kernel_with_gain_matches_float64_reference(ctx, family, gain):
     a = Undistorter(cal, framing="fit", refine="auto")
     err = a.mapping_error
     assert err["max_px"] <= REFINE_TOLERANCE_PX and err["unconverged"] == 0, err
+
+
+@pytest.mark.parametrize("lens", [DivisionModel((320.0, 240.0), (-3.0,), norm=400.0),
+                                  KannalaBrandtModel((318.0, 243.0), (0.01,), focal=120.0)],
+                         ids=["division", "kannala-brandt"])
+def test_fill_framing_of_a_circular_fisheye_is_bounded_by_max_fov(lens):
+    """A circular fisheye: its horizon (the division model's pole, or 90
+    degrees off axis) lies inside the source frame on every side, so the
+    whole plane maps into the source and only max_fov bounds 'fill'."""
+    from unbend.calib.inverse import invert_any, output_positions
+
+    fit = framing_scale(lens, SIZE, "fit")
+    fill = framing_scale(lens, SIZE, "fill")
+    assert fit < fill < 2.0
+    fov = field_of_view(lens, SIZE, fill)
+    assert 140.0 < fov["diagonal_deg"] <= 150.0 + 1e-6
+    narrow = framing_scale(lens, SIZE, "fill", max_fov=120.0)
+    assert narrow > fill
+    # every output pixel has an exact inverse inside the source
+    px, py = output_positions(SIZE, lens.centre, fill)
+    res = invert_any(lens, px, py)
+    assert res.n_failed == 0
+    assert res.x.min() >= 0 and res.x.max() <= SIZE[0] - 1
+    assert res.y.min() >= 0 and res.y.max() <= SIZE[1] - 1

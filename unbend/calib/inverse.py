@@ -163,7 +163,10 @@ def framing_scale(forward: BrownModel, size, framing: str = "same",
     ``fit`` is closed form: the undistorted image of the source border must
     fit inside the output frame.  ``fill`` bisects on ``s`` until every
     border pixel of the output maps inside the source frame (exact Newton
-    inverse), to 1e-9 relative.
+    inverse), to 1e-9 relative; for a fisheye-family correction also within
+    ``max_fov`` degrees (below), which bounds it where the lens' horizon lies
+    inside the source frame (a circular fisheye: without the bound every
+    ``s > 0`` would map inside).
 
     For a fisheye-family correction (Kannala-Brandt, or a division model
     with l1 < 0) ``fit`` shows at most ``max_fov`` degrees (default
@@ -218,16 +221,28 @@ def framing_scale(forward: BrownModel, size, framing: str = "same",
         return s
     # fill
     qx, qy = _edge_points(size, None)
+    # A fisheye-family correction whose horizon (180 degrees, or the division
+    # model's pole) lies inside the source frame maps the whole plane into
+    # the frame: every s > 0 would pass the source test, and its infimum 0
+    # shows an infinite view.  Such a correction fills at most max_fov degrees
+    # (as 'fit' does): every output border pixel must also lie within
+    # f tan(max_fov / 2) of the centre.  Lenses whose view the source frame
+    # clips first are unaffected.
+    rmax = None
+    if angle_focal(forward) is not None:
+        _, _, rmax = _fov_limited_edges(forward, qx, qy, max_fov)
 
     def inside(s: float) -> bool:
         px = cx + (qx - cx) / s
         py = cy + (qy - cy) / s
+        if rmax is not None and np.hypot(px - cx, py - cy).max() > rmax:
+            return False
         res = invert_any(forward, px, py)
         if res.n_failed:
             return False
         return bool(np.all((res.x >= 0) & (res.x <= w - 1) & (res.y >= 0) & (res.y <= h - 1)))
 
-    lo = framing_scale(forward, size, "fit") * 0.5
+    lo = framing_scale(forward, size, "fit", max_fov) * 0.5
     hi = 1.0
     grow = 0
     while not inside(hi):

@@ -298,3 +298,27 @@ def test_to_dtype_float_is_a_plain_cast():
     out = to_dtype(v, np.float32)
     assert out.dtype == np.float32
     np.testing.assert_array_equal(out, v.astype(np.float32))
+
+
+@pytest.mark.parametrize("points, rows, quad", [(16, 1, False), (16, 4, False), (32, 2, False),
+                                                (8, 4, True)])
+def test_lattice_maps_out_rows_equal_those_rows_of_the_whole_maps(points, rows, quad):
+    """``out_rows`` computes only the lattice rows the chosen output rows need,
+    with the same values as the whole maps there (the engine's twin prescreen
+    checks a subset of rows)."""
+    from unbend.calib.reference import lattice_maps
+
+    fwd = BrownModel((101.3, 58.7), (3e-6, 2e-11), (1e-5, -2e-5))
+    size = (200, 117)                      # the last item moved back over its neighbour
+
+    def source_at(qx, qy):
+        return fwd.apply(np.asarray(qx, float), np.asarray(qy, float))
+
+    mx, my = lattice_maps(source_at, size, points=points, rows=rows, quad=quad)
+    sel = np.array([0, 1, 3, 4, 5, 37, 64, 100, 115, 116])
+    sx, sy = lattice_maps(source_at, size, points=points, rows=rows, quad=quad, out_rows=sel)
+    assert sx.shape == (sel.size, size[0])
+    np.testing.assert_array_equal(sx, mx[sel])
+    np.testing.assert_array_equal(sy, my[sel])
+    with pytest.raises(ValueError, match="out_rows"):
+        lattice_maps(source_at, size, out_rows=[size[1]])

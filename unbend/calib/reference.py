@@ -204,7 +204,7 @@ def output_positions(size, centre, scale: float = 1.0):
 
 
 def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int = 1,
-                 quad: bool = False):
+                 quad: bool = False, out_rows=None):
     """Float64 twin of the kernel's full lattice (``kernels/lattice.cl`` with
     ``-DLATTICE_FULL``): source positions computed at ``points`` lattice
     points of every work item's ``pixels``-pixel row segment and interpolated
@@ -232,7 +232,10 @@ def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int 
     ``D_k = f_k-1 - 2 f_k + f_k+1`` the second differences of the blended
     row's points (``D_0 = D_1``, ``D_last = D_last-1``), ``a`` the segment
     under the centre of the pixel's 8 (``j // 8 * 8 + 3.5``).
-    Returns float64 ``(map_x, map_y)`` of shape ``(H, W)`` (``W >= pixels``).
+    Returns float64 ``(map_x, map_y)`` of shape ``(H, W)`` (``W >= pixels``);
+    with ``out_rows`` (output row indices) only those rows, shape
+    ``(len(out_rows), W)``, the same values as those rows of the whole maps
+    (only the lattice rows they need are computed).
     """
     w, h = int(size[0]), int(size[1])
     if w < pixels:
@@ -242,18 +245,21 @@ def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int 
     starts = np.minimum(np.arange(0, w, pixels), w - pixels)
     k = np.arange(points, dtype=np.float64) * (pixels - 1) / (points - 1)
     qx = (starts[:, None] + k[None, :]).ravel()
-    v = np.arange(h, dtype=np.float64)
+    sel = np.arange(h) if out_rows is None else np.asarray(out_rows, dtype=np.int64).ravel()
+    if sel.size and (sel.min() < 0 or sel.max() >= h):
+        raise ValueError(f"lattice_maps: out_rows must lie in 0..{h - 1}")
+    n = sel.size
     if quad and (rows < 2 or points < 3):
         raise ValueError(f"lattice_maps: the quadratic lattice needs rows > 1 and 3 points or "
                          f"more, got rows={rows}, points={points}")
     if rows > 1:
-        vt = (np.arange(h) // rows) * rows
+        vt = (sel // rows) * rows
         vb = np.minimum(vt + rows, h - 1)
         vp = np.where(vt >= rows, vt - rows, 0)
         vn = np.minimum(vb + rows, h - 1)
         lrows = np.unique(np.concatenate([vt, vb] + ([vp, vn] if quad else []))).astype(np.float64)
     else:
-        lrows = v
+        lrows = sel.astype(np.float64)
     lx, ly = source_at(np.broadcast_to(qx[None, :], (lrows.size, qx.size)),
                        np.broadcast_to(lrows[:, None], (lrows.size, qx.size)))
     if rows > 1:
@@ -261,7 +267,7 @@ def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int 
         it = np.array([at[int(r)] for r in vt])
         ib = np.array([at[int(r)] for r in vb])
         den = (vb - vt).astype(np.float64)
-        t = np.where(den > 0, (np.arange(h) - vt) / np.where(den > 0, den, 1.0), 0.0)[:, None]
+        t = np.where(den > 0, (sel - vt) / np.where(den > 0, den, 1.0), 0.0)[:, None]
         lx = np.asarray(lx, np.float64)
         ly = np.asarray(ly, np.float64)
         if quad:
@@ -280,8 +286,8 @@ def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int 
         else:
             lx = lx[it] + t * (lx[ib] - lx[it])
             ly = ly[it] + t * (ly[ib] - ly[it])
-    lx = np.asarray(lx, np.float64).reshape(h, starts.size, points)
-    ly = np.asarray(ly, np.float64).reshape(h, starts.size, points)
+    lx = np.asarray(lx, np.float64).reshape(n, starts.size, points)
+    ly = np.asarray(ly, np.float64).reshape(n, starts.size, points)
     j = np.arange(pixels)
     q = j * (points - 1) / (pixels - 1)
     a = np.minimum(np.floor(q).astype(int), points - 2)
@@ -296,8 +302,8 @@ def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int 
         c = -t * (1.0 - t) / 2.0
         centre = (j // 8 * 8 + 3.5) * (points - 1) / (pixels - 1)
         sa = np.minimum(np.floor(centre).astype(int), points - 2)
-    mx = np.empty((h, w))
-    my = np.empty((h, w))
+    mx = np.empty((n, w))
+    my = np.empty((n, w))
     for i, ub in enumerate(starts):     # later items overwrite the overlap, as in the kernel
         ox = lx[:, i, a] + t * (lx[:, i, a + 1] - lx[:, i, a])
         oy = ly[:, i, a] + t * (ly[:, i, a + 1] - ly[:, i, a])

@@ -809,12 +809,14 @@ class Undistorter:
             if full:
                 if self.size[0] < self.pixels_per_item:
                     return None
+                # only the output rows checked (and the lattice rows they need)
                 mx, my = lattice_maps(source_at, self.size, self.pixels_per_item,
                                       points=int(opts.get("LATTICE_POINTS", 16)),
                                       rows=int(opts.get("LATTICE_ROWS", 1)),
-                                      quad=opts.get("LATTICE_QUAD", "0") != "0")
-                mx = mx[::stride, ::stride][np.ix_(iy, ix)]
-                my = my[::stride, ::stride][np.ix_(iy, ix)]
+                                      quad=opts.get("LATTICE_QUAD", "0") != "0",
+                                      out_rows=iy * stride)
+                mx = mx[:, ::stride][:, ix]
+                my = my[:, ::stride][:, ix]
             else:
                 qx = (np.arange(w) * stride).astype(np.float64)[ix]
                 qy = (np.arange(h) * stride).astype(np.float64)[iy]

@@ -360,3 +360,34 @@ def test_fill_framing_of_a_circular_fisheye_is_bounded_by_max_fov(lens):
     assert res.n_failed == 0
     assert res.x.min() >= 0 and res.x.max() <= SIZE[0] - 1
     assert res.y.min() >= 0 and res.y.max() <= SIZE[1] - 1
+
+
+def test_max_fov_from_calibrate_is_stored_and_used_for_fit_and_fill(tmp_path):
+    """``unbend calibrate --max-fov`` (calibrate_lines(max_fov=...)) is the view the
+    calibration's 'fit' and 'fill' framings show everywhere after: it is stored in
+    inverse.domain, survives the file and a rescale, and the engine's plan uses it."""
+    from unbend.host.plan import UndistortPlan
+
+    cal = C.calibrate_lines(_lines(KB, n=25), SIZE, "KB2DC", framing="fit", max_fov=120.0)
+    assert cal.domain["max_fov"] == 120.0 and cal.max_fov == 120.0
+    narrow = framing_scale(cal.forward, SIZE, "fit", max_fov=120.0)
+    assert cal.domain["scale"] == pytest.approx(narrow)
+    p = tmp_path / "kb120.json"
+    save_calibration(cal, p)
+    back = load_calibration(p)
+    assert back.max_fov == 120.0
+    inv, dom = back.inverse_for("fit")
+    assert inv == back.inverse and dom["scale"] == pytest.approx(narrow)   # the stored inverse
+    _, dom = back.inverse_for("fill")
+    assert dom["scale"] == pytest.approx(framing_scale(cal.forward, SIZE, "fill", max_fov=120.0))
+    assert UndistortPlan(back, framing="fit").scale == pytest.approx(narrow)
+    assert back.rescaled((320, 240)).max_fov == 120.0
+    # without the key: the default view
+    doc = json.loads(p.read_text())
+    del doc["inverse"]["domain"]["max_fov"]
+    plain = calibration_from_dict(doc, "plain.json")
+    assert plain.max_fov == 150.0
+    assert plain.inverse_for("fit")[1]["scale"] == pytest.approx(framing_scale(cal.forward, SIZE, "fit"))
+    doc["inverse"]["domain"]["max_fov"] = 200
+    with pytest.raises(CalibrationError, match=r"bad\.json: inverse\.domain\.max_fov"):
+        calibration_from_dict(doc, "bad.json")

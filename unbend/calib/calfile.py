@@ -151,7 +151,7 @@ SECTION_KEYS = {
     "forward.division": ("kind", "centre", "norm", "lambda", "tangential", "gain"),
     "inverse": ("kind", "centre", "radial", "tangential", "gain", "domain"),
     "inverse.fisheye": ("kind", "centre", "length", "base", "m", "domain"),
-    "domain": ("framing", "scale"),
+    "domain": ("framing", "scale", "max_fov"),
 }
 
 
@@ -226,6 +226,16 @@ class Calibration:
                 self._inverse_cache[key] = hit
         return hit
 
+    @property
+    def max_fov(self) -> float:
+        """The widest view (degrees) that the ``fit`` and ``fill`` framings of a
+        fisheye-family correction show (:func:`~unbend.calib.inverse.framing_scale`):
+        ``inverse.domain.max_fov`` as ``unbend calibrate --max-fov`` stored it, else
+        :data:`~unbend.calib.inverse.DEFAULT_MAX_FOV` (150).  Other models ignore it."""
+        from .inverse import DEFAULT_MAX_FOV
+
+        return float(self.domain.get("max_fov", DEFAULT_MAX_FOV)) if self.domain else DEFAULT_MAX_FOV
+
     def _fisheye_inverse_for(self, framing: str):
         """Fisheye kinds: the stored closed-form inverse when its framing matches, else one
         fitted (:func:`~unbend.calib.fisheye.fit_closed_form_inverse`) over that framing's
@@ -251,7 +261,7 @@ class Calibration:
             raise CalibrationError(f"{src}: forward: the correction folds the frame over near "
                                    f"({fold[0]:.1f}, {fold[1]:.1f}) px; recalibrate")
         try:
-            scale = framing_scale(fw, self.image_size, framing)
+            scale = framing_scale(fw, self.image_size, framing, max_fov=self.max_fov)
         except CalibrationError as e:
             raise CalibrationError(f"{src}: forward: {e}") from None
         if (isinstance(self.inverse, FisheyeInverse) and self.domain.get("framing") == framing
@@ -262,7 +272,7 @@ class Calibration:
             px, py = output_positions((w, h), fw.centre, scale)
             st = max(1, int(math.ceil(math.sqrt(w * h / 2.5e5))))
             inv, _ = fit_closed_form_inverse(fw, px[::st, ::st], py[::st, ::st])
-            hit = (inv, {"framing": framing, "scale": scale})
+            hit = (inv, {"framing": framing, "scale": scale, "max_fov": self.max_fov})
         with self._lock:
             self._inverse_cache[(framing, "fisheye")] = hit
         return hit
@@ -339,6 +349,8 @@ class Calibration:
                 inv = FisheyeInverse(i.kind, (i.centre[0] * s + t, i.centre[1] * s + t),
                                      i.length * s, i.coeffs, i.base)
             dom = dict(self.domain) if inv is not None else {"framing": "same", "scale": 1.0}
+            if "max_fov" in self.domain:          # the view limit is the user's, at any size
+                dom["max_fov"] = float(self.domain["max_fov"])
             return Calibration((w, h), fwd, inv, dom, fit, self.source, dict(self.extra),
                                fisheye=fwd)
         if self.opencv is not None:
@@ -364,6 +376,8 @@ class Calibration:
             inv = self.inverse.to_dict()
             inv["domain"] = {"framing": self.domain.get("framing", "same"),
                              "scale": float(self.domain.get("scale", 1.0))}
+            if "max_fov" in self.domain:
+                inv["domain"]["max_fov"] = float(self.domain["max_fov"])
             out["inverse"] = inv
         out["fit"] = _jsonable(self.fit)
         return out
@@ -695,7 +709,14 @@ def _domain(ctx: _Ctx, dom) -> dict:
     scale = ctx.number(dom["scale"], "inverse.domain.scale")
     if not 1e-3 <= scale <= 1e3:
         raise ctx.err("inverse.domain.scale", "a scale between 1e-3 and 1e3", dom["scale"])
-    return {"framing": framing, "scale": scale}
+    out = {"framing": framing, "scale": scale}
+    if "max_fov" in dom:
+        fov = ctx.number(dom["max_fov"], "inverse.domain.max_fov")
+        if not 0 < fov < 180:
+            raise ctx.err("inverse.domain.max_fov", "an angle between 0 and 180 degrees (exclusive)",
+                          dom["max_fov"])
+        out["max_fov"] = fov
+    return out
 
 
 def _fit_and_extra(ctx: _Ctx, d: dict) -> tuple[dict, dict]:

@@ -691,7 +691,8 @@ def _finish_fisheye(ff, lines: LineSet, size, framing: str, max_fov: float, fit:
     fit["wall_time_s"] = time.perf_counter() - t0
     if source:
         fit["source"] = source
-    return Calibration(size, fwd, inv, {"framing": framing, "scale": scale}, fit, fisheye=fwd)
+    return Calibration(size, fwd, inv, {"framing": framing, "scale": scale, "max_fov": float(max_fov)},
+                       fit, fisheye=fwd)
 
 
 def _name(m: BrownModel) -> str:

@@ -47,7 +47,8 @@ def add_parser(sub, verb):
                         "Brown R<n>[P<m>][DC], or a fisheye family: KB<n>[P2][DC] "
                         "(Kannala-Brandt), D<n>[P2][DC] (division)")
     p.add_argument("--max-fov", type=float, default=None, metavar="DEG",
-                   help="widest angle the 'fit' framing of a Kannala-Brandt correction shows "
+                   help="widest angle the 'fit' and 'fill' framings of a fisheye correction "
+                        "(Kannala-Brandt, division) show, stored in the file for every later use "
                         "(default 150; a lens that sees 180 degrees or more has no finite "
                         "perspective 'fit')")
     p.add_argument("--strict", action="store_true",

@@ -392,6 +392,38 @@ def test_layouts_and_out(device, monkeypatch, path):
     assert np.array_equal(u3(np.ascontiguousarray(rgb[:, :, ::-1])[:, :, ::-1]), ref3)
 
 
+def test_same_arrays_again_only_launch_and_see_new_content(device):
+    """A second call with the same image and out memory launches the kernel on
+    the last call's buffers (REUSE_FRAME_BUFFERS, PoCL's CPU devices): the
+    frame's new content is read, and any change of memory, layout or write
+    flag goes through the checks again."""
+    cal = calibration("mild")
+    u = Undistorter(cal, device=device)
+    if not u.direct_host:
+        pytest.skip(f"not a PoCL CPU device: {u.device.name}")
+    fresh = Undistorter(cal, device=device)
+    img = textured((H, W), np.uint8, seed=11)
+    out = np.empty((H, W), np.uint8)
+    assert u(img, out=out) is out and np.array_equal(out, fresh(img))
+    assert u._fast is not None                                  # kept for the next call
+    img[...] = textured((H, W), np.uint8, seed=12)               # the next frame, same array
+    assert u(img, out=out) is out and np.array_equal(out, fresh(img))
+    view = img[:]                                               # another object, same memory
+    assert u(view, out=out) is out and np.array_equal(out, fresh(img))
+    other = np.empty_like(out)                                  # another out: rechecked, kept
+    assert np.array_equal(u(img, out=other), out)
+    assert u._fast is not None and u._fast[1][0][0] == other.__array_interface__["data"][0]
+    other.flags.writeable = False                               # write flag changed: refused
+    with pytest.raises(ImageError, match="read-only"):
+        u(img, out=other)
+    assert u._fast is not None                                  # the state is still the old one
+    img.shape = (W, H)                                          # layout changed in place
+    with pytest.raises(ImageError, match="size"):
+        u(img, out=out.reshape(W, H))
+    img.shape = (H, W)
+    res = u(img)                                                # a result array of its own:
+    assert np.array_equal(res, fresh(img)) and u._fast is None  # nothing held
+
 @pytest.mark.parametrize("image, message", [
     (np.zeros((H, W), np.uint16), "expected uint8 HxWx3, got uint16 (120, 160)"),
     (np.zeros((H, W, 3), np.uint16), "expected uint8 HxWx3, got uint16 (120, 160, 3)"),

@@ -167,6 +167,16 @@ USE_ZERO_COPY = True
 #: and RGBA, 800x600 RGB, 1080p float32 grey): 0.14-0.26 ms less a call (map, unmap
 #: and their completions).  Other runtimes map.  False: map everywhere.
 SKIP_MAP_ON_POCL_CPU = True
+#: On those devices (``direct_host``) a call with the same image and out memory
+#: as the last one (the same address, shape, strides, dtype and write flags,
+#: compared in one ``__array_interface__`` each) skips the format checks and the
+#: buffers: the last call's two USE_HOST_PTR buffers are still the kernel's
+#: arguments, and their storage is the arrays themselves, so the call only
+#: launches and waits.  Measured against the same call wrapping new buffers,
+#: interleaved, PoCL, this 2-core Zen 3: see docs/performance-lenses.md.  The
+#: engine holds the two arrays until a call with others.  False: every call
+#: wraps new buffers.
+REUSE_FRAME_BUFFERS = True
 #: the name prefixes of PoCL's devices that run on this host's CPU and share its
 #: memory (PoCL names its devices after the driver: "pthread-AMD EPYC"); other PoCL
 #: CPU devices (a remote one) map as other runtimes do
@@ -498,6 +508,10 @@ class Undistorter:
         self._features = None
         self._launches: dict = {}
         self._buffers = None
+        #: the steady-state call (REUSE_FRAME_BUFFERS): the layout keys of the last
+        #: image and out, the launch size, and their buffers set as the kernel's
+        #: arguments (which hold the two arrays); None: no such call yet
+        self._fast = None
         self.last_event = None
         self._cpu = bool(self.device.type & cl.device_type.CPU)
         self.zero_copy = use_zero_copy(self._cpu, shares_host_memory(self.device))
@@ -543,6 +557,7 @@ class Undistorter:
         knl.set_arg(3, np.int32(h))
         knl.set_arg(4, np.int32(BORDERS[self.border]))
         knl.set_arg(5, np.float32(self.border_value))
+        self._drop_fast()
         self._knl = knl
         # its launch size, once (the build options are fixed by now)
         self._image_launch = self._launch_size()
@@ -576,6 +591,7 @@ class Undistorter:
             self._build_image_kernel()
         except BaseException:
             self.plan, self.channels, self.dtype = prev
+            self._drop_fast()
             self._program = self._knl = self._image_launch = None
             raise
         self._infer = (False, False)
@@ -973,7 +989,30 @@ class Undistorter:
         """Undistort ``image`` (HxW / HxWx1 for one channel, HxWxC otherwise,
         of this engine's dtype and the calibration's size).  Non-contiguous and
         read-only arrays are fine.  Returns a new array of the input's shape,
-        or writes ``out`` (same shape and dtype, writeable) and returns it."""
+        or writes ``out`` (same shape and dtype, writeable) and returns it.
+
+        Called again with the same ``image`` and ``out`` memory (the same
+        address, shape, strides, dtype and write flags: a stream decoded into
+        one array and corrected into another), the call only launches the
+        kernel (REUSE_FRAME_BUFFERS); the engine then holds a reference to
+        those two arrays until a call with other arrays."""
+        fast = self._fast
+        if fast is not None and type(image) is np.ndarray and type(out) is np.ndarray:
+            si, oi = image.__array_interface__, out.__array_interface__
+            if ((si["data"], si["shape"], si["strides"], si["typestr"]) == fast[0]
+                    and (oi["data"], oi["shape"], oi["strides"], oi["typestr"]) == fast[1]):
+                cl = self._cl
+                with self._lock:
+                    if self._fast is fast:
+                        try:
+                            self.last_event = ev = cl.enqueue_nd_range_kernel(
+                                self.queue, self._knl, *fast[2])
+                            ev.wait()
+                        except cl.Error as e:
+                            if self._exhausted(e):
+                                raise self._cl_failure(e, self._frame_bytes()) from None
+                            raise
+                        return out
         if self._knl is None:
             with self._lock:
                 if self._knl is None:
@@ -986,7 +1025,8 @@ class Undistorter:
                                     else type(out).__name__))
             if out.__array_interface__["data"][1]:          # (address, read-only)
                 raise ImageError("out: expected a writeable array, got a read-only one")
-        else:
+        caller_out = out is not None
+        if not caller_out:
             out = aligned_empty(image.shape, self.dtype) if self.zero_copy else \
                 np.empty(image.shape, self.dtype)
         cl = self._cl
@@ -995,7 +1035,7 @@ class Undistorter:
                 self._alloc()
             try:
                 if self.zero_copy:
-                    self._enqueue_in_place(image, out)
+                    self._enqueue_in_place(image, out, keep=caller_out)
                 else:
                     self._enqueue(image, out)
             except cl.Error as e:
@@ -1020,8 +1060,21 @@ class Undistorter:
         except (cl.LogicError, cl.MemoryError, cl.RuntimeError) as e:
             raise self._cl_failure(e, array.nbytes) from None
 
-    def _enqueue_in_place(self, image, out) -> None:
+    def _drop_fast(self) -> None:
+        """Forget the steady-state call (under the lock, or before any call):
+        its buffers released, its arrays no longer held."""
+        fast, self._fast = self._fast, None
+        if fast is not None:
+            fast[3].release()
+            fast[4].release()
+
+    def _enqueue_in_place(self, image, out, keep: bool = False) -> None:
         """Launch on the caller's arrays (under the lock; ``zero_copy``).
+
+        With ``keep`` (``out`` is the caller's) on a direct-host device, where
+        the kernel reads and writes the two arrays themselves, their buffers
+        stay set as the kernel's arguments for the next call with the same
+        memory (``_fast``, REUSE_FRAME_BUFFERS); any other call drops them.
 
         Everything before the launch is on the frame's critical path (measured
         0.1-0.25 ms a call with the checks written as separate NumPy calls, at
@@ -1046,12 +1099,14 @@ class Undistorter:
         target = out if (oi["strides"] is None and o0 % _FRAME_ALIGN == 0
                          and (o0 >= s0 + src.nbytes or s0 >= o0 + out.nbytes)) else \
             aligned_empty(image.shape, self.dtype)
+        self._drop_fast()
         src_g = self._wrap(mf.READ_ONLY, src)
         try:
             dst_g = self._wrap(mf.WRITE_ONLY, target)
         except OpenCLError:
             src_g.release()
             raise
+        kept = False
         try:
             self._set_args(src_g, dst_g)
             self.last_event = cl.enqueue_nd_range_kernel(q, self._knl, gsize, lsize)
@@ -1072,9 +1127,16 @@ class Undistorter:
                 finally:
                     m.base.release(q)
                 q.finish()
+            if (keep and REUSE_FRAME_BUFFERS and self.direct_host and src is image
+                    and target is out):
+                self._fast = ((si["data"], si["shape"], si["strides"], si["typestr"]),
+                              (oi["data"], oi["shape"], oi["strides"], oi["typestr"]),
+                              (gsize, lsize), src_g, dst_g)
+                kept = True
         finally:
-            src_g.release()
-            dst_g.release()
+            if not kept:
+                src_g.release()
+                dst_g.release()
         if target is not out:
             np.copyto(out, target)
 

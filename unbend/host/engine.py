@@ -215,6 +215,12 @@ def gpu_local_size(items_x: int, rows: int, multiple: int, max_items: int) -> tu
 _FRAME_ALIGN = 16
 
 
+def _memory_key(ai: dict) -> tuple:
+    """What the steady-state call compares of an array (REUSE_FRAME_BUFFERS), from
+    its ``__array_interface__``: (address, read-only), shape, strides, dtype."""
+    return ai["data"], ai["shape"], ai["strides"], ai["typestr"]
+
+
 def aligned_empty(shape, dtype, align: int = _FRAME_ALIGN) -> np.ndarray:
     """``np.empty(shape, dtype)`` whose data start is a multiple of ``align`` bytes
     (a view into a slightly larger byte array)."""
@@ -801,8 +807,7 @@ class Undistorter:
         calibration's per-pixel kernel (exact), or a lattice that does not
         fit the frame."""
         stride = _check_stride(self.size)
-        opts = dict((o[2:] + "=1").split("=")[:2] for o in self._extra_options
-                    if o.startswith("-D"))
+        opts = self._defines()
         full = opts.get("LATTICE_FULL", "0") != "0"
         if self.opencv is not None:
             if not full:
@@ -916,15 +921,17 @@ class Undistorter:
             cached = self._launches[key] = self._compute_launch_size(knl)
         return cached
 
+    def _defines(self) -> dict:
+        """The current extra build options' macros, ``{"LATTICE_ROWS": "4", ...}``
+        (``-DNAME`` alone: "1")."""
+        return dict((o[2:] + "=1").split("=")[:2] for o in self._extra_options
+                    if o.startswith("-D"))
+
     def _rows_per_item(self) -> int:
         """Rows per work item of the current build options (-DLATTICE_ROWS times
         -DLATTICE_BLOCKS), else 1."""
-        rows = blocks = 1
-        for o in self._extra_options:
-            if o.startswith("-DLATTICE_ROWS="):
-                rows = int(o.split("=", 1)[1])
-            elif o.startswith("-DLATTICE_BLOCKS="):
-                blocks = int(o.split("=", 1)[1])
+        d = self._defines()
+        rows, blocks = int(d.get("LATTICE_ROWS", 1)), int(d.get("LATTICE_BLOCKS", 1))
         return rows * blocks if rows > 1 else 1
 
     def _compute_launch_size(self, knl=None):
@@ -998,9 +1005,8 @@ class Undistorter:
         those two arrays until a call with other arrays."""
         fast = self._fast
         if fast is not None and type(image) is np.ndarray and type(out) is np.ndarray:
-            si, oi = image.__array_interface__, out.__array_interface__
-            if ((si["data"], si["shape"], si["strides"], si["typestr"]) == fast[0]
-                    and (oi["data"], oi["shape"], oi["strides"], oi["typestr"]) == fast[1]):
+            if (_memory_key(image.__array_interface__) == fast[0]
+                    and _memory_key(out.__array_interface__) == fast[1]):
                 cl = self._cl
                 with self._lock:
                     if self._fast is fast:
@@ -1129,9 +1135,7 @@ class Undistorter:
                 q.finish()
             if (keep and REUSE_FRAME_BUFFERS and self.direct_host and src is image
                     and target is out):
-                self._fast = ((si["data"], si["shape"], si["strides"], si["typestr"]),
-                              (oi["data"], oi["shape"], oi["strides"], oi["typestr"]),
-                              (gsize, lsize), src_g, dst_g)
+                self._fast = (_memory_key(si), _memory_key(oi), (gsize, lsize), src_g, dst_g)
                 kept = True
         finally:
             if not kept:

@@ -211,21 +211,64 @@ def test_auto_refine_picks_fewest_steps(device, lens, framing):
         assert u.refine >= 1           # the closed form alone misses 0.01 px on this lens
 
 
-def test_auto_refine_warns_when_the_most_steps_miss(device, caplog):
+def _bad_inverse_calibration():
     strong = _lens("strong")
     # an inverse with K1 of the wrong sign (the strong lens's is 4e-5 px^-2, the
     # inverse's about -4e-5): 0.31 px off after 4 steps in float64
-    bad = Calibration((W, H), strong, inverse=BrownModel(strong.centre, (8e-5,), ()),
-                      domain={"framing": "same", "scale": 1.0})
+    return Calibration((W, H), strong, inverse=BrownModel(strong.centre, (8e-5,), ()),
+                       domain={"framing": "same", "scale": 1.0})
+
+
+def test_auto_refine_warns_when_the_most_steps_miss(device, caplog, monkeypatch):
+    """With the stored inverse only (HIGHER_INVERSE off), a closed form that 4
+    steps cannot bring within the tolerance: MAX_REFINE steps and a warning."""
+    monkeypatch.setattr(engine_mod, "HIGHER_INVERSE", 0)
     with caplog.at_level(logging.WARNING, logger="unbend.host.engine"):
-        u = Undistorter(bad, device=device)
+        u = Undistorter(_bad_inverse_calibration(), device=device)
     assert u.refine == engine_mod.MAX_REFINE
     assert u.mapping_error["max_px"] > engine_mod.REFINE_TOLERANCE_PX
     assert any("Newton steps" in r.getMessage() for r in caplog.records)
 
 
+def test_auto_takes_a_higher_order_inverse_where_it_saves_steps(device, caplog, monkeypatch):
+    """refine='auto' on a Brown calibration tries the inverse refitted with two
+    more radial terms (the same tangential terms and gain) and takes it where it
+    needs fewer Newton steps within the tolerance and no more than 1.25x the
+    error (engine.HIGHER_INVERSE).  The suite's wide lens with the first-order
+    gain at 512x384: R3P2 needs 2 steps, R5P2 1, at no loss of accuracy; the
+    plan, info() and an engine whose format the first image fixes
+    (plan.with_format) carry the refitted inverse, and the kernel's positions
+    are measured against the exact inverse as before.  A stored inverse that 4
+    steps cannot correct (K1 of the wrong sign) is replaced the same way, and
+    then nothing warns."""
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    cal = suite_calibration("wide-first-order", (512, 384))
+    with monkeypatch.context() as m:
+        m.setattr(engine_mod, "HIGHER_INVERSE", 0)
+        plain = Undistorter(cal, device=device)
+    u = Undistorter(cal, device=device)
+    assert (plain.refine, plain.info()["inverse_model"]) == (2, "R3P2+first-order")
+    assert (u.refine, u.info()["inverse_model"]) == (1, "R5P2+first-order")
+    assert u.plan.inverse is u.inverse and len(u.inverse.radial) == 5
+    assert cal.inverse is not u.inverse and len(cal.inverse.radial) == 3      # not changed
+    err, err0 = u.mapping_error["max_px"], plain.mapping_error["max_px"]
+    assert err <= engine_mod.REFINE_TOLERANCE_PX and err <= 1.25 * err0
+    # the same positions as the exact inverse, through the image kernel too
+    img = textured((384, 512), np.uint8, seed=4)
+    assert np.abs(u(img).astype(int) - plain(img).astype(int)).max() <= 2
+    late = Undistorter(cal, dtype=None, device=device)       # the format from the first image
+    late(img)
+    assert late.plan.inverse is late.inverse and late.info()["inverse_model"] == "R5P2+first-order"
+    with caplog.at_level(logging.WARNING, logger="unbend.host.engine"):
+        fixed = Undistorter(_bad_inverse_calibration(), device=device)
+    assert fixed.refine < engine_mod.MAX_REFINE and len(fixed.inverse.radial) == 3
+    assert fixed.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
+    assert not any("Newton steps" in r.getMessage() for r in caplog.records)
+
+
 @pytest.mark.parametrize("size", [(128, 96), (300, 180)])
-def test_auto_refine_takes_more_steps_for_a_wide_lens_framed_to_fit(device, size):
+def test_auto_refine_takes_more_steps_for_a_wide_lens_framed_to_fit(device, size, monkeypatch):
     """framing='fit' on a wide lens refits the closed form over a wider field,
     where it is far off (the suite's wide lens, 128x96: 0.46 px after 2 steps
     in float64); refine='auto' goes on past 2 steps until the kernel is within
@@ -233,9 +276,11 @@ def test_auto_refine_takes_more_steps_for_a_wide_lens_framed_to_fit(device, size
     lattice layout; not a whole number of 64-pixel items wide, so no full
     lattice) the Newton correction is too large to interpolate (measured 0.41
     px with 4 steps on the lattice), so auto takes the steps at every pixel
-    (-DNO_LATTICE, measured 5e-5 px), gain or no gain."""
+    (-DNO_LATTICE, measured 5e-5 px), gain or no gain.  With the plan's R3P2
+    inverse (HIGHER_INVERSE off: a higher-order one needs fewer steps here)."""
     from unbend.workflows.bench_lenses import suite_calibration
 
+    monkeypatch.setattr(engine_mod, "HIGHER_INVERSE", 0)
     u = Undistorter(suite_calibration("wide", size), framing="fit", device=device)
     assert u.scale < 0.5
     assert u._twin_max_error(2) > 10 * engine_mod.REFINE_TOLERANCE_PX
@@ -1114,9 +1159,11 @@ def test_auto_rules_out_candidates_by_their_float64_twin(device, monkeypatch):
     kernel's own maps are measured at, within float32 rounding, with the
     lattice auto chose and per pixel (-DNO_LATTICE); and auto chooses the same steps, lattice and error as it does
     without the twin, in fewer builds (the wide lens with the conic gain: 2
-    steps, so 0 and 1 are ruled out)."""
+    steps, so 0 and 1 are ruled out; with the plan's inverse: HIGHER_INVERSE
+    off)."""
     from unbend.workflows.bench_lenses import suite_calibration
 
+    monkeypatch.setattr(engine_mod, "HIGHER_INVERSE", 0)
     cal = suite_calibration("wide-conic", (1024, 190))
     measured = []
     real = Undistorter._measure

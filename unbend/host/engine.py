@@ -44,9 +44,9 @@ import threading
 import numpy as np
 
 from ..calib.model import BrownModel
-from ..calib.inverse import refine_newton
+from ..calib.inverse import fit_inverse, refine_newton
 from ..calib.reference import CHECK_PIXELS, frame_stride, invert, lattice_maps, output_positions
-from ..errors import CalibrationError, ImageError, OpenCLError
+from ..errors import CalibrationError, ConvergenceError, ImageError, OpenCLError
 from .cache import get_program
 from .context import import_cl, is_pocl, resolve, shares_host_memory
 from .plan import (BORDERS, CHANNELS, DTYPES, MAX_REFINE, MAX_TERMS, UndistortPlan,  # noqa: F401
@@ -137,6 +137,23 @@ PRESCREEN_FACTOR = 2.0
 #: where its twin misses it too and is no better than this share of the measured error:
 #: the lattice's interpolation error, not the steps', is what misses there
 PRESCREEN_NO_GAIN = 0.9
+#: refine="auto" on Brown calibrations: once the Newton steps are chosen with the plan's
+#: inverse, the inverse refitted with this many more radial terms (then also one more
+#: tangential term) is tried, and taken where it needs fewer steps
+#: (engine._auto_higher_inverse); 0: never.  Measured on the suite's wide lens with the
+#: first-order and the sine gains at 1280x960 (R3P2 with two steps -> R5P2 with one,
+#: same lattice): 1.09-1.16x the kernel's speed, worst-case mapping error 3.27e-3 ->
+#: 3.18e-3 px
+HIGHER_INVERSE = 2
+#: ... provided its worst-case mapping error is at most this many times the current
+#: one, or this many pixels (accuracy is not traded for the step beyond that)
+HIGHER_INVERSE_ERROR_RATIO = 1.25
+HIGHER_INVERSE_ERROR_PX = 2.5e-3
+#: samples per axis of the output frame the tried inverse is fitted on
+#: (calib.inverse.fit_inverse; the stored inverse: 256): measured on the suite's wide
+#: lens with the first-order gain, 5.6x faster to fit than 256, its residual RMS over
+#: the grid within 1 % (0.2383 px against 0.2367 px, before the Newton steps)
+HIGHER_INVERSE_GRID = 128
 #: the float64 twin runs on at most about this many of the check pixels (the check
 #: grid thinned evenly, its last row and column kept)
 PRESCREEN_PIXELS = 1 << 16
@@ -229,6 +246,24 @@ def aligned_empty(shape, dtype, align: int = _FRAME_ALIGN) -> np.ndarray:
     raw = np.empty(n + align, np.uint8)
     off = (-raw.__array_interface__["data"][0]) % align
     return raw[off:off + n].view(dt).reshape(shape)
+
+
+def _warn_missed(best) -> None:
+    """refine='auto''s warning where its choice ``(refine, error)`` misses the tolerance."""
+    if best[1]["max_px"] > REFINE_TOLERANCE_PX:
+        log.warning("refine='auto': no build within %d Newton steps meets the tolerance: a "
+                    "worst-case mapping error of %.3g px (> %g px) over the output frame "
+                    "with %d", MAX_REFINE, best[1]["max_px"], REFINE_TOLERANCE_PX, best[0])
+
+
+def _inverse_name(inverse):
+    """``R3P2``, ``R5P2+first-order``...: the shape of the closed-form inverse the
+    kernel evaluates (None: an OpenCV calibration, evaluated as it is)."""
+    if not isinstance(inverse, BrownModel):
+        return None if inverse is None else type(inverse).__name__
+    name = f"R{len(inverse.radial)}" + (f"P{len(inverse.tangential)}" if inverse.tangential else "")
+    kind = getattr(getattr(inverse, "gain", None), "kind", "none")
+    return name + ("" if kind == "none" else f"+{kind}")
 
 
 def _copy_aligned(a: np.ndarray) -> np.ndarray:
@@ -543,7 +578,12 @@ class Undistorter:
             if plan.refine == "auto":
                 self._mapping_error = self._auto_direct_lattice()
         elif plan.refine == "auto":
-            self.refine, self._mapping_error = self._auto_refine()
+            higher = bool(HIGHER_INVERSE) and plan.model_kind == "brown"
+            self.refine, self._mapping_error = self._auto_refine(warn=not higher)
+            if higher and self.refine > 0:
+                self._auto_higher_inverse()
+            if higher:
+                _warn_missed((self.refine, self._mapping_error))
         else:
             self.refine = int(plan.refine)
         self._maps_program = self._build(self.refine, image=False)
@@ -679,7 +719,10 @@ class Undistorter:
                 self.size, self.scale, _check_stride(self.size), self.vector_width,
                 self.pixels_per_item, self.addons)
 
-    def _auto_refine(self):
+    def _auto_refine(self, warn: bool = True):
+        """(refine, mapping error) chosen with the current plan's inverse (the
+        fewest steps, the cheapest lattice layout within the tolerance); with
+        ``warn``, a warning where even MAX_REFINE steps miss it."""
         key = self._auto_key()
         with _auto_lock:
             hit = _auto_cache.get(key)
@@ -724,13 +767,76 @@ class Undistorter:
                 if cand[1]["max_px"] < best[1]["max_px"]:
                     best, options = cand, extra
         self._extra_options = list(options)
-        if best[1]["max_px"] > REFINE_TOLERANCE_PX:
-            log.warning("refine='auto': no build within %d Newton steps meets the tolerance: a "
-                        "worst-case mapping error of %.3g px (> %g px) over the output frame "
-                        "with %d", MAX_REFINE, best[1]["max_px"], REFINE_TOLERANCE_PX, best[0])
+        if warn:
+            _warn_missed(best)
         with _auto_lock:
             _auto_cache[key] = (best[0], dict(best[1]), list(self._extra_options))
         return best
+
+    def _auto_higher_inverse(self) -> None:
+        """refine='auto', Brown calibrations, after the steps were chosen with the
+        plan's inverse: the inverse refitted with HIGHER_INVERSE more radial terms
+        (the same tangential terms and gain kind, then one tangential term more;
+        fitted over the same framing and scale: calib.inverse.fit_inverse) is taken where it needs fewer Newton steps within
+        REFINE_TOLERANCE_PX and its worst-case error is at most
+        max(HIGHER_INVERSE_ERROR_RATIO x the current one, HIGHER_INVERSE_ERROR_PX).
+        A closed form closer to the exact inverse leaves less for the steps to do,
+        and a step costs more than two terms of the closed form (on the CPU lattice
+        the steps, with any angular gain, run at its points; elsewhere at every
+        pixel).  Its float64 twin with one step fewer decides first whether it is
+        worth building.  Sets the plan, the inverse, the steps, the build options
+        and the mapping error; leaves them as they were otherwise."""
+        key = ("higher",) + self._auto_key() + (self.framing,)
+        with _auto_lock:
+            hit = _auto_cache.get(key, False)
+        if hit is False:
+            hit = self._higher_inverse_search()
+            with _auto_lock:
+                _auto_cache[key] = hit
+        if hit is not None:
+            self.plan = self.plan.with_inverse(hit)
+            self.inverse = hit
+            self.refine, self._mapping_error = self._auto_refine(warn=False)   # cached by the search
+
+    def _higher_inverse_search(self):
+        """The inverse _auto_higher_inverse takes, or None (the state restored).
+        Tried in order, while none is taken: HIGHER_INVERSE more radial terms, then
+        also one more tangential term (P3: the P1 P2 terms scaled radially) where
+        there are P1 P2."""
+        inv = self.inverse
+        nr, nt = len(inv.radial), len(inv.tangential)
+        specs = [(nr + HIGHER_INVERSE, nt)] + ([(nr + HIGHER_INVERSE, nt + 1)] if nt >= 2 else [])
+        saved = (self.plan, self.inverse, list(self._extra_options), self.refine,
+                 self._mapping_error)
+        bound = min(REFINE_TOLERANCE_PX,
+                    max(HIGHER_INVERSE_ERROR_RATIO * saved[4]["max_px"], HIGHER_INVERSE_ERROR_PX))
+        gain = getattr(getattr(inv, "gain", None), "kind", None)
+        try:
+            for r_terms, t_terms in specs:
+                if r_terms > MAX_TERMS or t_terms > MAX_TERMS:
+                    continue
+                spec = f"R{r_terms}" + (f"P{t_terms}" if t_terms else "")
+                try:
+                    cand = fit_inverse(self.forward, self.size, self.framing, spec=spec, gain=gain,
+                                       scale=self.scale, grid=HIGHER_INVERSE_GRID).model
+                    plan = saved[0].with_inverse(cand)
+                except (CalibrationError, ConvergenceError, ValueError, np.linalg.LinAlgError) as e:
+                    log.debug("refine='auto': no %s inverse to try (%s)", spec, e)
+                    continue
+                self.plan, self.inverse, self._extra_options = plan, cand, list(saved[2])
+                twin = self._twin_max_error(saved[3] - 1)     # with the chosen lattice layout
+                if twin is None or not twin <= bound:
+                    continue
+                r, err = self._auto_refine(warn=False)
+                if r < saved[3] and err["max_px"] <= bound:
+                    log.debug("refine='auto': a %s inverse needs %d Newton steps (%.3g px), the "
+                              "plan's %d (%.3g px)", spec, r, err["max_px"], saved[3],
+                              saved[4]["max_px"])
+                    return cand
+            return None
+        finally:
+            (self.plan, self.inverse, self._extra_options, self.refine,
+             self._mapping_error) = saved
 
     def _auto_direct_lattice(self):
         """refine='auto' for an OpenCV calibration (no Newton steps): the
@@ -1198,6 +1304,7 @@ class Undistorter:
             "border_value": self.border_value,
             "interpolation": self.interpolation,
             "refine": self.refine,
+            "inverse_model": _inverse_name(self.inverse),
             "mapping_error": self.mapping_error,
             "zero_copy": self.zero_copy,
             "direct_host": self.direct_host,

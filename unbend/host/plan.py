@@ -20,6 +20,7 @@ the top-left pixel (as OpenCV).
 """
 from __future__ import annotations
 
+import copy
 import functools
 import hashlib
 import json
@@ -190,7 +191,23 @@ class UndistortPlan:
         channels, dt = check_format(channels, dtype)
         if (channels, dt) == (self.channels, self.dtype):
             return self
-        return UndistortPlan(self.calibration, channels, dt, **self._options())
+        plan = UndistortPlan(self.calibration, channels, dt, **self._options())
+        plan.inverse = self.inverse            # the same one (with_inverse's included)
+        return plan
+
+    def with_inverse(self, inverse) -> "UndistortPlan":
+        """This plan with another closed-form inverse for the same framing (a
+        Brown model fitted for it, e.g. ``calibration.inverse_for(framing,
+        spec="R5P2")``): what ``refine="auto"`` switches to where a
+        higher-order inverse needs fewer Newton steps (engine.HIGHER_INVERSE)."""
+        if self.inverse is None:
+            raise ValueError("with_inverse: an OpenCV calibration has no Brown inverse")
+        if len(inverse.radial) > MAX_TERMS or len(inverse.tangential) > MAX_TERMS:
+            raise CalibrationError(f"inverse model: at most {MAX_TERMS} radial and "
+                                   f"{MAX_TERMS} tangential terms are supported")
+        plan = copy.copy(self)
+        plan.inverse = inverse
+        return plan
 
     def rescaled(self, size) -> "UndistortPlan":
         """This plan for images of ``size`` resampled from the calibration's

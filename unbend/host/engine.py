@@ -43,6 +43,7 @@ import threading
 
 import numpy as np
 
+from ..calib.calfile import _spec_name
 from ..calib.model import BrownModel
 from ..calib.inverse import fit_inverse, refine_newton
 from ..calib.reference import CHECK_PIXELS, frame_stride, invert, lattice_maps, output_positions
@@ -261,7 +262,7 @@ def _inverse_name(inverse):
     kernel evaluates (None: an OpenCV calibration, evaluated as it is)."""
     if not isinstance(inverse, BrownModel):
         return None if inverse is None else type(inverse).__name__
-    name = f"R{len(inverse.radial)}" + (f"P{len(inverse.tangential)}" if inverse.tangential else "")
+    name = _spec_name(inverse)
     kind = getattr(getattr(inverse, "gain", None), "kind", "none")
     return name + ("" if kind == "none" else f"+{kind}")
 

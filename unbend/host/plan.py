@@ -78,6 +78,13 @@ def check_format(channels, dtype, exc: type = ValueError) -> tuple:
     return int(channels), dt
 
 
+def _check_terms(name: str, model) -> None:
+    """A CalibrationError where ``model`` has more terms than the kernel holds."""
+    if len(model.radial) > MAX_TERMS or len(model.tangential) > MAX_TERMS:
+        raise CalibrationError(f"{name} model: at most {MAX_TERMS} radial and "
+                               f"{MAX_TERMS} tangential terms are supported")
+
+
 def _portable_from_env() -> bool:
     return os.environ.get("UNBEND_PORTABLE", "") not in ("", "0")
 
@@ -170,9 +177,7 @@ class UndistortPlan:
                 scale = framing_scale(self.forward, self.size, framing)
             self.scale = float(scale)
             for name, m in (("forward", self.forward), ("inverse", self.inverse)):
-                if len(m.radial) > MAX_TERMS or len(m.tangential) > MAX_TERMS:
-                    raise CalibrationError(f"{name} model: at most {MAX_TERMS} radial and "
-                                           f"{MAX_TERMS} tangential terms are supported")
+                _check_terms(name, m)
         w, h = self.size
         #: the normalising length L (half the frame diagonal), pixels
         self.length = 0.5 * math.hypot(w, h)
@@ -202,9 +207,7 @@ class UndistortPlan:
         higher-order inverse needs fewer Newton steps (engine.HIGHER_INVERSE)."""
         if self.inverse is None:
             raise ValueError("with_inverse: an OpenCV calibration has no Brown inverse")
-        if len(inverse.radial) > MAX_TERMS or len(inverse.tangential) > MAX_TERMS:
-            raise CalibrationError(f"inverse model: at most {MAX_TERMS} radial and "
-                                   f"{MAX_TERMS} tangential terms are supported")
+        _check_terms("inverse", inverse)
         plan = copy.copy(self)
         plan.inverse = inverse
         return plan

@@ -3,10 +3,12 @@ side in one process, and cv2.remap.
 
 Method
 ------
-* For each Brown lens of ``unbend bench --lenses`` (``--lenses``, default the bench lens and
-  the wide lens with each gain) and case (``--cases``), two engines on one profiling queue,
-  both ``refine="auto"``: A with ``HIGHER_INVERSE = 0`` (the plan's R3P2 inverse), B as the
-  engine ships.  Each reports its steps, its inverse and its worst-case mapping error over
+* For each lens (``--lenses``: names of ``unbend bench --lenses``, default the bench lens and
+  the wide lens with each gain, or calibration files, e.g. the real ones in ``shared/data``
+  calibrated with ``unbend calibrate``: a file's lens runs at its own image size) and case
+  (``--cases``), two engines on one profiling queue, both ``refine="auto"`` and
+  ``--framing``: A with ``HIGHER_INVERSE = 0`` (the plan's inverse: R3P2, or a fisheye
+  family's 4-term closed form), B as the engine ships.  Each reports its steps, its inverse and its worst-case mapping error over
   every pixel of the output frame (against the float64 exact inverse).
 * Timed, interleaved: each round runs A and B (the order alternating) and ``cv2.remap``
   (CV_32FC1 maps from A's ``maps()``, ``INTER_LINEAR``, ``dst`` preallocated), after 3 untimed
@@ -20,12 +22,14 @@ Run: ``python bench/ab_higher_inverse.py --size 1280x960 --markdown out.md``.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import cv2
 import numpy as np
 
 import unbend.host.engine as engine_mod
+from unbend.calib.calfile import load_calibration
 from unbend.host.context import get_queue
 from unbend.host.engine import Undistorter
 from unbend.workflows.bench_lenses import suite_calibration
@@ -40,17 +44,20 @@ def main(argv=None) -> None:
                                         "wide-sine")
     ap.add_argument("--cases", default="gray8,rgb8,rgba8,gray16,grayf32")
     ap.add_argument("--size", default="1280x960")
+    ap.add_argument("--framing", default="same", choices=("same", "fit", "fill"))
     ap.add_argument("--rounds", type=int, default=25)
     ap.add_argument("--markdown", default=None)
     a = ap.parse_args(argv)
-    w, h = (int(v) for v in a.size.split("x"))
+    size = tuple(int(v) for v in a.size.split("x"))
     queue = get_queue(None, profiling=True)
     rng = np.random.default_rng(1)
-    rows = ["| lens | format | A: steps, inverse, max px | B: steps, inverse, max px | kernel "
+    rows = ["| lens, size | format | A: steps, inverse, max px | B: steps, inverse, max px | kernel "
             "speed-up B/A | A kernel ms | B kernel ms | cv2.remap/e2e A | cv2.remap/e2e B | "
             "ctor s A / B |", "|---|---|---|---|---|---|---|---|---|---|"]
     speed = []
     for lens in a.lenses.split(","):
+        cal = load_calibration(lens) if lens.endswith(".json") else suite_calibration(lens, size)
+        w, h = cal.image_size
         for case in a.cases.split(","):
             channels, dtype = CASES[case]
             engines, ctor = [], []
@@ -59,8 +66,8 @@ def main(argv=None) -> None:
                 engine_mod.HIGHER_INVERSE = higher
                 try:
                     t = time.perf_counter()
-                    engines.append(Undistorter(suite_calibration(lens, (w, h)), channels=channels,
-                                               dtype=dtype, device=queue))
+                    engines.append(Undistorter(cal, channels=channels, dtype=dtype, device=queue,
+                                               framing=a.framing))
                     ctor.append(time.perf_counter() - t)
                 finally:
                     engine_mod.HIGHER_INVERSE = real
@@ -93,7 +100,7 @@ def main(argv=None) -> None:
             def desc(u):
                 return (f"{u.refine}, {u.info()['inverse_model']}, "
                         f"{u.mapping_error['max_px']:.2e}")
-            row = (f"| {lens} | {case} | {desc(A)} | {desc(B)} | {s:.3f}x | "
+            row = (f"| {os.path.basename(lens)} {w}x{h} | {case} | {desc(A)} | {desc(B)} | {s:.3f}x | "
                    f"{np.median(k[0]):.3f} | {np.median(k[1]):.3f} | {c / np.median(e[0]):.2f}x | "
                    f"{c / np.median(e[1]):.2f}x | {ctor[0]:.1f} / {ctor[1]:.1f} |")
             rows.append(row)
@@ -103,7 +110,8 @@ def main(argv=None) -> None:
     print(tail)
     if a.markdown:
         with open(a.markdown, "w", encoding="utf-8") as f:
-            f.write(f"# refine='auto' with (B) and without (A) the higher-order inverse, {w}x{h}\n\n"
+            f.write(f"# refine='auto' with (B) and without (A) the higher-order inverse, "
+                    f"framing {a.framing!r}\n\n"
                     f"{a.rounds} interleaved rounds after 3 untimed; device "
                     f"{queue.device.name.strip()}; OpenCV {cv2.__version__} "
                     f"({cv2.getNumThreads()} threads).\n\n" + "\n".join(rows) + "\n" + tail + "\n")

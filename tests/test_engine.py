@@ -1353,19 +1353,28 @@ def test_auto_refine_leaves_the_lattice_for_a_strong_kinked_gain(device):
     lattice is not tried): with the Newton steps on the lattice no step count
     meets 0.01 px (measured at 1100x320: 0.0102 px with 2, 3 and 4 steps and
     the gain on the lattice, 0.0100 px with the gain per pixel), so
-    refine='auto' builds the Newton steps at every pixel too (-DNO_LATTICE)
-    and meets it (measured 8e-5 px with 2 steps).  At 1024x320 it takes the
+    refine='auto' with the plan's R3P2 inverse builds the Newton steps at every
+    pixel too (-DNO_LATTICE) and meets it (measured 8e-5 px with 2 steps).  The
+    higher-order inverse search then holds a candidate to the tolerance (not to
+    1.25x that fallback's error) and takes R5P3 with 1 step on the lattice
+    (measured 3.3e-3 px; its kernel 2.26x faster, uint8 grey).  At 1024x320 it takes the
     full lattice, whose measured worst case is within 0.01 px."""
     from unbend.calib.model import Gain
     from unbend.workflows import bench_lenses as BL
 
     gain = Gain("zero-order", {"a": 0.02, "b": 1.0, "alpha": 0.4})
     size = (1100, 320)
-    u = Undistorter(BL._brown_calibration(BL.wide_lens(size, gain), size), device=device)
+    cal = BL._brown_calibration(BL.wide_lens(size, gain), size)
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(engine_mod, "HIGHER_INVERSE", 0)
+        u = Undistorter(cal, device=device)
     if u.pixels_per_item != 64:
         pytest.skip("the lattice is for CPU devices")
-    assert u.mapping_error["max_px"] <= 0.01
+    assert u.mapping_error["max_px"] <= 0.01 and u.refine == 2
     assert "lattice" not in u.features and not u.newton_lattice
+    higher = Undistorter(cal, device=device)
+    assert (higher.refine, higher.info()["inverse_model"]) == (1, "R5P3+zero-order")
+    assert higher.mapping_error["max_px"] <= 0.01 and higher.newton_lattice
     size = (1024, 320)
     full = Undistorter(BL._brown_calibration(BL.wide_lens(size, gain), size), device=device)
     assert full.mapping_error["max_px"] <= 0.01

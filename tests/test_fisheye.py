@@ -235,6 +235,39 @@ def test_calibration_file_round_trip_and_errors(tmp_path):
     assert half.forward.norm == pytest.approx(200.0)
 
 
+#: a 180-degree circular fisheye of the division family at 320x320 (the real 640x640 one's
+#: normalised coefficients, ../shared/data/ricoh_fisheye_8x5 calibrated D2DC, halved)
+FISH180 = DivisionModel((167.15, 148.75), (-1.70, -1.50), norm=0.5 * math.hypot(320, 320))
+
+
+def test_minimax_closed_form_lowers_the_worst_case():
+    """fit_closed_form_inverse(objective="max"): Lawson's reweighting trades RMS for the worst
+    case, which is what the engine's tolerance bounds; least squares keeps the smallest RMS.
+    The kernel holds 6 terms m, and a calibration file with more is refused, naming it."""
+    from unbend.calib.reference import output_positions
+
+    px, py = output_positions((320, 320), FISH180.centre, 1.0)
+    ls, s_ls = fit_closed_form_inverse(FISH180, px, py, n_terms=6)
+    mm, s_mm = fit_closed_form_inverse(FISH180, px, py, n_terms=6, objective="max")
+    assert len(mm.coeffs) == 6 and s_mm["points"] == s_ls["points"] == 320 * 320
+    assert s_mm["max_px"] < 0.25 * s_ls["max_px"], (s_ls, s_mm)
+    assert s_mm["rms_px"] >= s_ls["rms_px"]
+    # the stats are the distance to the exact inverse
+    xd, yd, ok, _ = FISH180.distort(px, py)
+    xi, yi = mm.apply(px, py)
+    assert np.nanmax(np.hypot(xi - xd, yi - yd)[ok]) == pytest.approx(s_mm["max_px"], rel=1e-9)
+    with pytest.raises(ValueError, match="objective: expected 'rms' or 'max'"):
+        fit_closed_form_inverse(FISH180, px, py, objective="minimax")
+    with pytest.raises(ValueError, match="n_terms: expected 0 to 6"):
+        fit_closed_form_inverse(FISH180, px, py, n_terms=7)
+    cal = Calibration((320, 320), FISH180, mm, {"framing": "same", "scale": 1.0}, fisheye=FISH180)
+    d = json.loads(json.dumps(cal.to_dict()))
+    assert calibration_from_dict(d, "ok.json").inverse.coeffs == mm.coeffs
+    d["inverse"]["m"] = d["inverse"]["m"] + [0.0]
+    with pytest.raises(CalibrationError, match=r"bad\.json: inverse\.m: expected at most 6"):
+        calibration_from_dict(d, "bad.json")
+
+
 def test_gain_reaches_the_kernel_macros():
     """A forward gain: the closed-form inverse stays gain-free and the kernel gets the gain's
     macros (FISH_GAIN ...); without one, no gain macro at all (the gain-free program)."""
@@ -391,3 +424,32 @@ def test_max_fov_from_calibrate_is_stored_and_used_for_fit_and_fill(tmp_path):
     doc["inverse"]["domain"]["max_fov"] = 200
     with pytest.raises(CalibrationError, match=r"bad\.json: inverse\.domain\.max_fov"):
         calibration_from_dict(doc, "bad.json")
+
+
+def test_auto_takes_a_higher_order_fisheye_inverse_where_it_saves_steps(ctx, monkeypatch):
+    """refine='auto' on a fisheye family tries the closed form with two more terms m, fitted
+    for the worst case (engine.HIGHER_INVERSE_KINDS), and takes it where it needs fewer
+    Newton steps within the tolerance and no more than 1.25x the error: the 180-degree
+    division fisheye at 320x320 needs 2 steps with the stored 4-term least-squares closed
+    form, 1 with the 6-term minimax one (measured 4.95e-3 px both).  The plan and info()
+    carry it; the calibration's own inverse is left as it was; the images agree."""
+    import unbend.host.engine as engine_mod
+    from unbend.host.engine import Undistorter
+    from _fault_helpers import textured
+
+    cal0 = Calibration((320, 320), FISH180, None, fisheye=FISH180)
+    inv, dom = cal0.inverse_for("same")
+    cal = Calibration((320, 320), FISH180, inv, dom, fisheye=FISH180)
+    with monkeypatch.context() as m:
+        m.setattr(engine_mod, "HIGHER_INVERSE", 0)
+        plain = Undistorter(cal)
+    u = Undistorter(cal)
+    assert (plain.refine, plain.info()["inverse_model"]) == (2, "division M4")
+    assert (u.refine, u.info()["inverse_model"]) == (1, "division M6")
+    assert u.plan.inverse is u.inverse and cal.inverse is inv and len(inv.coeffs) == 4
+    err, err0 = u.mapping_error["max_px"], plain.mapping_error["max_px"]
+    assert err <= engine_mod.REFINE_TOLERANCE_PX and err <= 1.25 * err0
+    img = textured((320, 320), np.uint8, seed=5)
+    assert np.abs(u(img).astype(int) - plain(img).astype(int)).max() <= 2
+    with pytest.raises(ValueError, match="with_inverse: expected a FisheyeInverse"):
+        u.plan.with_inverse(cal.forward)

@@ -125,6 +125,7 @@ from .model import GAIN_PARAMS, BrownModel, Gain
 from .opencv_fisheye import OpenCVFisheyeModel, fisheye_model_from_dict
 from .opencv_model import OpenCVModel, model_from_dict
 from .fisheye import FISHEYE_KINDS, DivisionModel, FisheyeInverse, FisheyeModel, KannalaBrandtModel
+from .fisheye import INVERSE_TERMS as FISHEYE_INVERSE_TERMS
 
 __all__ = ["FORMAT", "Calibration", "load_calibration", "save_calibration", "calibration_from_dict"]
 
@@ -749,7 +750,7 @@ def _fisheye_calibration(ctx: _Ctx, d: dict, size, source) -> Calibration:
         if not L > 0:
             raise ctx.err("inverse.length", "a positive length in pixels", inv["length"])
         inverse = FisheyeInverse(forward.kind, tuple(c), L,
-                                 tuple(ctx.numbers(inv["m"], "inverse.m", max_length=MAX_TERMS)),
+                                 tuple(ctx.numbers(inv["m"], "inverse.m", max_length=FISHEYE_INVERSE_TERMS)),
                                  ctx.number(inv["base"], "inverse.base"))
         if "domain" in inv:
             domain = _domain(ctx, inv["domain"])

@@ -18,6 +18,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from ..calib.fisheye import INVERSE_TERMS as FISHEYE_INVERSE_TERMS
 from ..errors import CalibrationError
 
 __all__ = ["float_literal", "int_literal", "define", "build_options", "model_defines",
@@ -199,6 +200,9 @@ def fisheye_defines(forward, inverse, length: float) -> dict:
         d.update(gain_defines("FISH", forward.gain))
     d["FINV_W"] = L / _as_float(inverse.length, "inverse length")
     d["FINV_BASE"] = _as_float(inverse.base, "inverse base")
+    if len(inverse.coeffs) > FISHEYE_INVERSE_TERMS:
+        raise CalibrationError(f"fisheye kernel: at most {FISHEYE_INVERSE_TERMS} inverse terms m, "
+                               f"got {len(inverse.coeffs)}")
     d["FINV_NM"] = len(inverse.coeffs)
     for i, m in enumerate(inverse.coeffs):
         d[f"FINV_M{i + 1}"] = _as_float(m, f"inverse m[{i}]")

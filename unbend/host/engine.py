@@ -44,6 +44,7 @@ import threading
 import numpy as np
 
 from ..calib.calfile import _spec_name
+from ..calib.fisheye import INVERSE_TERMS, FisheyeInverse, fit_closed_form_inverse
 from ..calib.model import BrownModel
 from ..calib.inverse import fit_inverse, refine_newton
 from ..calib.reference import CHECK_PIXELS, frame_stride, invert, lattice_maps, output_positions
@@ -146,6 +147,13 @@ PRESCREEN_NO_GAIN = 0.9
 #: same lattice): 1.09-1.16x the kernel's speed, worst-case mapping error 3.27e-3 ->
 #: 3.18e-3 px
 HIGHER_INVERSE = 2
+#: the model kinds the search covers: Brown (R(n+2)P(m), then R(n+2)P(m+1), least
+#: squares: calib.inverse.fit_inverse) and the fisheye families (the closed form with
+#: HIGHER_INVERSE more m_i, up to the kernel's calib.fisheye.INVERSE_TERMS, fitted for
+#: the smallest worst case: fit_closed_form_inverse(objective="max")).  Measured on the
+#: real division-model calibrations (640x480 wide lens, 640x640 180-degree fisheye,
+#: `same` framing): the closed form's worst case 0.213 -> 0.0031 px and 1.28 -> 0.054 px
+HIGHER_INVERSE_KINDS = ("brown", "kannala-brandt", "division")
 #: ... provided its worst-case mapping error is at most this many times the current
 #: one, or this many pixels (accuracy is not traded for the step beyond that)
 HIGHER_INVERSE_ERROR_RATIO = 1.25
@@ -260,6 +268,8 @@ def _warn_missed(best) -> None:
 def _inverse_name(inverse):
     """``R3P2``, ``R5P2+first-order``...: the shape of the closed-form inverse the
     kernel evaluates (None: an OpenCV calibration, evaluated as it is)."""
+    if isinstance(inverse, FisheyeInverse):
+        return f"{inverse.kind} M{len(inverse.coeffs)}"
     if not isinstance(inverse, BrownModel):
         return None if inverse is None else type(inverse).__name__
     name = _spec_name(inverse)
@@ -579,7 +589,7 @@ class Undistorter:
             if plan.refine == "auto":
                 self._mapping_error = self._auto_direct_lattice()
         elif plan.refine == "auto":
-            higher = bool(HIGHER_INVERSE) and plan.model_kind == "brown"
+            higher = bool(HIGHER_INVERSE) and plan.model_kind in HIGHER_INVERSE_KINDS
             self.refine, self._mapping_error = self._auto_refine(warn=not higher)
             if higher and self.refine > 0:
                 self._auto_higher_inverse()
@@ -775,10 +785,12 @@ class Undistorter:
         return best
 
     def _auto_higher_inverse(self) -> None:
-        """refine='auto', Brown calibrations, after the steps were chosen with the
-        plan's inverse: the inverse refitted with HIGHER_INVERSE more radial terms
-        (the same tangential terms and gain kind, then one tangential term more;
-        fitted over the same framing and scale: calib.inverse.fit_inverse) is taken where it needs fewer Newton steps within
+        """refine='auto', Brown and fisheye-family calibrations, after the steps were
+        chosen with the plan's inverse: the inverse refitted with HIGHER_INVERSE more
+        terms (Brown: radial, the same tangential terms and gain kind, then one
+        tangential term more, calib.inverse.fit_inverse; the fisheye families: m_i,
+        fitted for the worst case, calib.fisheye.fit_closed_form_inverse; over the
+        same framing and scale) is taken where it needs fewer Newton steps within
         REFINE_TOLERANCE_PX and its worst-case error is at most
         max(HIGHER_INVERSE_ERROR_RATIO x the current one, HIGHER_INVERSE_ERROR_PX).
         A closed form closer to the exact inverse leaves less for the steps to do,
@@ -799,27 +811,56 @@ class Undistorter:
             self.inverse = hit
             self.refine, self._mapping_error = self._auto_refine(warn=False)   # cached by the search
 
-    def _higher_inverse_search(self):
-        """The inverse _auto_higher_inverse takes, or None (the state restored).
-        Tried in order, while none is taken: HIGHER_INVERSE more radial terms, then
-        also one more tangential term (P3: the P1 P2 terms scaled radially) where
-        there are P1 P2."""
+    def _higher_inverse_candidates(self):
+        """(name, fit) pairs, in the order _higher_inverse_search tries them: ``fit()``
+        returns the candidate inverse for the engine's framing and scale."""
         inv = self.inverse
+        if isinstance(inv, FisheyeInverse):
+            n = min(len(inv.coeffs) + HIGHER_INVERSE, INVERSE_TERMS)
+            fw, (w, h) = self.forward, self.size
+            # a grid of the output frame, its last row and column included (the worst
+            # case of a radial fit is at the corners)
+            cols = np.unique(np.linspace(0, w - 1, min(w, HIGHER_INVERSE_GRID)).round().astype(int))
+            rows = np.unique(np.linspace(0, h - 1, min(h, HIGHER_INVERSE_GRID)).round().astype(int))
+            px, py = output_positions(self.size, fw.centre, self.scale)
+
+            def fit_fisheye():
+                return fit_closed_form_inverse(fw, px[np.ix_(rows, cols)], py[np.ix_(rows, cols)],
+                                               n_terms=n, objective="max")[0]
+            return [(f"M{n} (minimax)", fit_fisheye)]
         nr, nt = len(inv.radial), len(inv.tangential)
         specs = [(nr + HIGHER_INVERSE, nt)] + ([(nr + HIGHER_INVERSE, nt + 1)] if nt >= 2 else [])
+        gain = getattr(getattr(inv, "gain", None), "kind", None)
+        out = []
+        for r_terms, t_terms in specs:
+            if r_terms > MAX_TERMS or t_terms > MAX_TERMS:
+                continue
+            spec = f"R{r_terms}" + (f"P{t_terms}" if t_terms else "")
+            out.append((spec, lambda spec=spec: fit_inverse(
+                self.forward, self.size, self.framing, spec=spec, gain=gain, scale=self.scale,
+                grid=HIGHER_INVERSE_GRID).model))
+        return out
+
+    def _higher_inverse_search(self):
+        """The inverse _auto_higher_inverse takes, or None (the state restored).
+        Tried in order, while none is taken (_higher_inverse_candidates): Brown,
+        HIGHER_INVERSE more radial terms, then also one more tangential term (P3:
+        the P1 P2 terms scaled radially) where there are P1 P2; the fisheye
+        families, HIGHER_INVERSE more m_i fitted for the worst case."""
         saved = (self.plan, self.inverse, list(self._extra_options), self.refine,
                  self._mapping_error)
         bound = min(REFINE_TOLERANCE_PX,
                     max(HIGHER_INVERSE_ERROR_RATIO * saved[4]["max_px"], HIGHER_INVERSE_ERROR_PX))
-        gain = getattr(getattr(inv, "gain", None), "kind", None)
+        if any(o.startswith(("-DNO_LATTICE", "-DNO_GAIN_LATTICE")) for o in saved[2]):
+            # the plan's inverse left the lattice (or its gain) because it missed the
+            # tolerance there, so its error is not what auto chose but what the per-pixel
+            # fallback happened to give: a candidate is held to the tolerance, as every
+            # layout auto takes is
+            bound = REFINE_TOLERANCE_PX
         try:
-            for r_terms, t_terms in specs:
-                if r_terms > MAX_TERMS or t_terms > MAX_TERMS:
-                    continue
-                spec = f"R{r_terms}" + (f"P{t_terms}" if t_terms else "")
+            for spec, fit in self._higher_inverse_candidates():
                 try:
-                    cand = fit_inverse(self.forward, self.size, self.framing, spec=spec, gain=gain,
-                                       scale=self.scale, grid=HIGHER_INVERSE_GRID).model
+                    cand = fit()
                     plan = saved[0].with_inverse(cand)
                 except (CalibrationError, ConvergenceError, ValueError, np.linalg.LinAlgError) as e:
                     log.debug("refine='auto': no %s inverse to try (%s)", spec, e)

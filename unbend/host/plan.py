@@ -32,6 +32,7 @@ import numpy as np
 
 from .._validate import fail, finite_float, one_of
 from ..calib.calfile import Calibration, calibration_from_dict, load_calibration
+from ..calib.fisheye import INVERSE_TERMS as FISHEYE_INVERSE_TERMS, FisheyeInverse
 from ..calib.inverse import FRAMINGS, framing_scale
 from ..errors import CalibrationError, ImageError
 from . import codegen
@@ -80,6 +81,11 @@ def check_format(channels, dtype, exc: type = ValueError) -> tuple:
 
 def _check_terms(name: str, model) -> None:
     """A CalibrationError where ``model`` has more terms than the kernel holds."""
+    if isinstance(model, FisheyeInverse):
+        if len(model.coeffs) > FISHEYE_INVERSE_TERMS:
+            raise CalibrationError(f"{name} model: at most {FISHEYE_INVERSE_TERMS} terms m "
+                                   f"are supported")
+        return
     if len(model.radial) > MAX_TERMS or len(model.tangential) > MAX_TERMS:
         raise CalibrationError(f"{name} model: at most {MAX_TERMS} radial and "
                                f"{MAX_TERMS} tangential terms are supported")
@@ -201,12 +207,18 @@ class UndistortPlan:
         return plan
 
     def with_inverse(self, inverse) -> "UndistortPlan":
-        """This plan with another closed-form inverse for the same framing (a
-        Brown model fitted for it, e.g. ``calibration.inverse_for(framing,
-        spec="R5P2")``): what ``refine="auto"`` switches to where a
-        higher-order inverse needs fewer Newton steps (engine.HIGHER_INVERSE)."""
+        """This plan with another closed-form inverse for the same framing (of
+        the plan's inverse's type: a Brown model fitted for it, e.g.
+        ``calibration.inverse_for(framing, spec="R5P2")``, or a fisheye
+        family's :class:`~unbend.calib.fisheye.FisheyeInverse` of the same
+        kind): what ``refine="auto"`` switches to where a higher-order inverse
+        needs fewer Newton steps (engine.HIGHER_INVERSE)."""
         if self.inverse is None:
-            raise ValueError("with_inverse: an OpenCV calibration has no Brown inverse")
+            raise ValueError("with_inverse: an OpenCV calibration has no closed-form inverse")
+        fish = isinstance(self.inverse, FisheyeInverse)
+        if fish != isinstance(inverse, FisheyeInverse) or (fish and inverse.kind != self.inverse.kind):
+            raise ValueError(f"with_inverse: expected a {type(self.inverse).__name__} like the "
+                             f"plan's, got {type(inverse).__name__}")
         _check_terms("inverse", inverse)
         plan = copy.copy(self)
         plan.inverse = inverse

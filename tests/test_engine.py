@@ -457,7 +457,8 @@ def test_same_arrays_again_only_launch_and_see_new_content(device):
     assert u(view, out=out) is out and np.array_equal(out, fresh(img))
     other = np.empty_like(out)                                  # another out: rechecked, kept
     assert np.array_equal(u(img, out=other), out)
-    assert u._fast is not None and u._fast[1][0][0] == other.__array_interface__["data"][0]
+    assert u._fast is not None and u._fast.args[1][0][0] == other.__array_interface__["data"][0]
+    assert len(u._fast.dst) == 2 and len(u._fast.src) == 1      # both outs kept
     other.flags.writeable = False                               # write flag changed: refused
     with pytest.raises(ImageError, match="read-only"):
         u(img, out=other)
@@ -468,6 +469,50 @@ def test_same_arrays_again_only_launch_and_see_new_content(device):
     img.shape = (H, W)
     res = u(img)                                                # a result array of its own:
     assert np.array_equal(res, fresh(img)) and u._fast is None  # nothing held
+
+def test_rotating_arrays_only_launch(device, monkeypatch):
+    """A stream that rotates through a few images and outs (double buffering, unbend
+    video's rings) launches on kept buffers (engine.FRAME_BUFFER_ARRAYS per side), any
+    image with any out: each result is the fresh engine's.  An image that is also the
+    out (in place), or an out overlapping the image, goes through the checks (a copy),
+    and then nothing is kept; more arrays than the limit drop the oldest; a byte cap
+    keeps fewer."""
+    cal = calibration("mild")
+    u = Undistorter(cal, device=device)
+    if not u.direct_host:
+        pytest.skip(f"not a PoCL CPU device: {u.device.name}")
+    fresh = Undistorter(cal, device=device)
+    imgs = [textured((H, W), np.uint8, seed=20 + i) for i in range(3)]
+    outs = [np.empty((H, W), np.uint8) for _ in range(2)]
+    wraps = []
+    real = Undistorter._wrap
+    monkeypatch.setattr(Undistorter, "_wrap", lambda self, f, a: wraps.append(self is u) or real(self, f, a))
+    for k in range(12):
+        img, out = imgs[k % 3], outs[k % 2]
+        img[0, k] ^= 0xFF                                        # new content, same memory
+        assert u(img, out=out) is out and np.array_equal(out, fresh(img))
+    assert len(u._fast.src) == 3 and len(u._fast.dst) == 2
+    assert sum(wraps) == 5                      # 12 calls, 3 + 2 buffers wrapped (and kept)
+    # in place: the checks copy the image, and nothing is kept
+    a = imgs[0].copy()
+    ref = fresh(a)
+    assert np.array_equal(u(a, out=a), ref) and u._fast is None
+    # an out overlapping a kept image (ping-pong arrays: each kept as image and as out)
+    b, c = imgs[1].copy(), imgs[2].copy()
+    u(b, out=c)
+    u(c, out=b)
+    assert u._fast is not None and len(u._fast.src) == 2 and len(u._fast.dst) == 2
+    ref = fresh(b)
+    assert np.array_equal(u(b, out=b), ref)                     # both kept, yet the same memory
+    monkeypatch.setattr(engine_mod, "FRAME_BUFFER_ARRAYS", 2)
+    for i in range(4):
+        u(imgs[i % 3], out=outs[i % 2])
+    assert len(u._fast.src) == 2
+    monkeypatch.setattr(engine_mod, "FRAME_BUFFER_BYTES", H * W)   # one frame's bytes
+    u(imgs[0].copy(), out=np.empty_like(outs[0]))
+    assert len(u._fast.src) == 1 and len(u._fast.dst) == 1
+    assert u._fast.nbytes == 2 * H * W
+
 
 @pytest.mark.parametrize("image, message", [
     (np.zeros((H, W), np.uint16), "expected uint8 HxWx3, got uint16 (120, 160)"),

@@ -203,6 +203,13 @@ SKIP_MAP_ON_POCL_CPU = True
 #: engine holds the two arrays until a call with others.  False: every call
 #: wraps new buffers.
 REUSE_FRAME_BUFFERS = True
+#: The steady-state call keeps the buffers of up to this many images and as many outs
+#: (the arrays a stream rotates through: double buffering, or ``unbend video``'s rings of
+#: queue_size + 2 = 6 frames each), any image with any out (their memory must not
+#: overlap), the oldest dropped first; and at most FRAME_BUFFER_BYTES of the arrays held
+#: in all.  A call without ``out`` drops them all (then nothing is held).
+FRAME_BUFFER_ARRAYS = 6
+FRAME_BUFFER_BYTES = 256 << 20
 #: the name prefixes of PoCL's devices that run on this host's CPU and share its
 #: memory (PoCL names its devices after the driver: "pthread-AMD EPYC"); other PoCL
 #: CPU devices (a remote one) map as other runtimes do
@@ -245,6 +252,43 @@ def _memory_key(ai: dict) -> tuple:
     """What the steady-state call compares of an array (REUSE_FRAME_BUFFERS), from
     its ``__array_interface__``: (address, read-only), shape, strides, dtype."""
     return ai["data"], ai["shape"], ai["strides"], ai["typestr"]
+
+
+class _Frames:
+    """The steady-state call's buffers (REUSE_FRAME_BUFFERS, FRAME_BUFFER_ARRAYS):
+    ``src`` and ``dst`` map an array's _memory_key to ``(buffer, first byte, end byte)``
+    (insertion order: the oldest first; each buffer holds its array), ``args`` is the
+    pair of keys whose buffers are the kernel's arguments now, ``launch`` its
+    ``(global, local)`` size."""
+
+    __slots__ = ("src", "dst", "args", "launch", "nbytes")
+
+    def __init__(self, launch):
+        self.src: dict = {}
+        self.dst: dict = {}
+        self.args = None
+        self.launch = launch
+        self.nbytes = 0
+
+    def add(self, side: dict, key, buf, lo: int, hi: int) -> None:
+        if key in side:
+            return
+        side[key] = (buf, lo, hi)
+        self.nbytes += hi - lo
+        while len(side) > FRAME_BUFFER_ARRAYS or (self.nbytes > FRAME_BUFFER_BYTES and len(side) > 1):
+            old = next(iter(side))
+            if old == key:
+                break
+            b, l0, h0 = side.pop(old)
+            self.nbytes -= h0 - l0
+            b.release()
+
+    def release(self) -> None:
+        for side in (self.src, self.dst):
+            for b, _, _ in side.values():
+                b.release()
+            side.clear()
+        self.args, self.nbytes = None, 0
 
 
 def aligned_empty(shape, dtype, align: int = _FRAME_ALIGN) -> np.ndarray:
@@ -560,9 +604,8 @@ class Undistorter:
         self._features = None
         self._launches: dict = {}
         self._buffers = None
-        #: the steady-state call (REUSE_FRAME_BUFFERS): the layout keys of the last
-        #: image and out, the launch size, and their buffers set as the kernel's
-        #: arguments (which hold the two arrays); None: no such call yet
+        #: the steady-state call (REUSE_FRAME_BUFFERS): a _Frames of the buffers kept
+        #: (which hold their arrays); None: no such call yet
         self._fast = None
         self.last_event = None
         self._cpu = bool(self.device.type & cl.device_type.CPU)
@@ -1146,27 +1189,34 @@ class Undistorter:
         read-only arrays are fine.  Returns a new array of the input's shape,
         or writes ``out`` (same shape and dtype, writeable) and returns it.
 
-        Called again with the same ``image`` and ``out`` memory (the same
-        address, shape, strides, dtype and write flags: a stream decoded into
-        one array and corrected into another), the call only launches the
-        kernel (REUSE_FRAME_BUFFERS); the engine then holds a reference to
-        those two arrays until a call with other arrays."""
+        Called again with an ``image`` and an ``out`` whose memory an earlier
+        call with ``out`` used (the same address, shape, strides, dtype and write
+        flags: a stream decoded into one array, or a few in turn, and corrected
+        into another), the call only launches the kernel (REUSE_FRAME_BUFFERS,
+        FRAME_BUFFER_ARRAYS); the engine then holds a reference to those arrays
+        until they are the oldest of more than FRAME_BUFFER_ARRAYS, or a call
+        without ``out``."""
         fast = self._fast
         if fast is not None and type(image) is np.ndarray and type(out) is np.ndarray:
-            if (_memory_key(image.__array_interface__) == fast[0]
-                    and _memory_key(out.__array_interface__) == fast[1]):
-                cl = self._cl
-                with self._lock:
-                    if self._fast is fast:
-                        try:
-                            self.last_event = ev = cl.enqueue_nd_range_kernel(
-                                self.queue, self._knl, *fast[2])
-                            ev.wait()
-                        except cl.Error as e:
-                            if self._exhausted(e):
-                                raise self._cl_failure(e, self._frame_bytes()) from None
-                            raise
-                        return out
+            ki = _memory_key(image.__array_interface__)
+            ko = _memory_key(out.__array_interface__)
+            cl = self._cl
+            with self._lock:
+                s = fast.src.get(ki) if self._fast is fast else None
+                d = fast.dst.get(ko) if s is not None else None
+                if d is not None and (s[2] <= d[1] or d[2] <= s[1]):     # not overlapping
+                    try:
+                        if fast.args != (ki, ko):
+                            self._set_args(s[0], d[0])
+                            fast.args = (ki, ko)
+                        self.last_event = ev = cl.enqueue_nd_range_kernel(
+                            self.queue, self._knl, *fast.launch)
+                        ev.wait()
+                    except cl.Error as e:
+                        if self._exhausted(e):
+                            raise self._cl_failure(e, self._frame_bytes()) from None
+                        raise
+                    return out
         if self._knl is None:
             with self._lock:
                 if self._knl is None:
@@ -1219,16 +1269,15 @@ class Undistorter:
         its buffers released, its arrays no longer held."""
         fast, self._fast = self._fast, None
         if fast is not None:
-            fast[3].release()
-            fast[4].release()
+            fast.release()
 
     def _enqueue_in_place(self, image, out, keep: bool = False) -> None:
         """Launch on the caller's arrays (under the lock; ``zero_copy``).
 
         With ``keep`` (``out`` is the caller's) on a direct-host device, where
         the kernel reads and writes the two arrays themselves, their buffers
-        stay set as the kernel's arguments for the next call with the same
-        memory (``_fast``, REUSE_FRAME_BUFFERS); any other call drops them.
+        are kept for the next calls with the same memory (``_fast``,
+        REUSE_FRAME_BUFFERS, FRAME_BUFFER_ARRAYS); any other call drops them all.
 
         Everything before the launch is on the frame's critical path (measured
         0.1-0.25 ms a call with the checks written as separate NumPy calls, at
@@ -1253,13 +1302,24 @@ class Undistorter:
         target = out if (oi["strides"] is None and o0 % _FRAME_ALIGN == 0
                          and (o0 >= s0 + src.nbytes or s0 >= o0 + out.nbytes)) else \
             aligned_empty(image.shape, self.dtype)
-        self._drop_fast()
-        src_g = self._wrap(mf.READ_ONLY, src)
+        keep = bool(keep and REUSE_FRAME_BUFFERS and self.direct_host and src is image
+                    and target is out)
+        fast = self._fast
+        if not keep or (fast is not None and fast.launch != (gsize, lsize)):
+            self._drop_fast()
+            fast = None
+        ki, ko = (_memory_key(si), _memory_key(oi)) if keep else (None, None)
+        s_hit = fast.src.get(ki) if fast is not None else None
+        d_hit = fast.dst.get(ko) if fast is not None else None
+        src_g = s_hit[0] if s_hit is not None else self._wrap(mf.READ_ONLY, src)
         try:
-            dst_g = self._wrap(mf.WRITE_ONLY, target)
+            dst_g = d_hit[0] if d_hit is not None else self._wrap(mf.WRITE_ONLY, target)
         except OpenCLError:
-            src_g.release()
+            if s_hit is None:
+                src_g.release()
             raise
+        if fast is not None:
+            fast.args = None                 # set below
         kept = False
         try:
             self._set_args(src_g, dst_g)
@@ -1281,14 +1341,19 @@ class Undistorter:
                 finally:
                     m.base.release(q)
                 q.finish()
-            if (keep and REUSE_FRAME_BUFFERS and self.direct_host and src is image
-                    and target is out):
-                self._fast = (_memory_key(si), _memory_key(oi), (gsize, lsize), src_g, dst_g)
+            if keep:
+                if fast is None:
+                    self._fast = fast = _Frames((gsize, lsize))
+                fast.add(fast.src, ki, src_g, s0, s0 + src.nbytes)
+                fast.add(fast.dst, ko, dst_g, o0, o0 + out.nbytes)
+                fast.args = (ki, ko)
                 kept = True
         finally:
             if not kept:
-                src_g.release()
-                dst_g.release()
+                if s_hit is None:
+                    src_g.release()
+                if d_hit is None:
+                    dst_g.release()
         if target is not out:
             np.copyto(out, target)
 

@@ -467,6 +467,11 @@ def test_same_arrays_again_only_launch_and_see_new_content(device):
     with pytest.raises(ImageError, match="size"):
         u(img, out=out.reshape(W, H))
     img.shape = (H, W)
+    img.dtype = np.int8                                         # dtype changed in place
+    with pytest.raises(ImageError, match="int8"):
+        u(img, out=out)
+    img.dtype = np.uint8
+    assert u(img, out=out) is out and np.array_equal(out, fresh(img))
     res = u(img)                                                # a result array of its own:
     assert np.array_equal(res, fresh(img)) and u._fast is None  # nothing held
 

@@ -261,33 +261,53 @@ class _Frames:
     pair of keys whose buffers are the kernel's arguments now, ``launch`` its
     ``(global, local)`` size."""
 
-    __slots__ = ("src", "dst", "args", "launch", "nbytes")
+    __slots__ = ("src", "dst", "ids", "args", "launch", "nbytes")
 
     def __init__(self, launch):
         self.src: dict = {}
         self.dst: dict = {}
+        #: id() of each kept entry's array object (the one its buffer was made over,
+        #: held by the entry) -> its key, for key()
+        self.ids: dict = {}
         self.args = None
         self.launch = launch
         self.nbytes = 0
 
-    def add(self, side: dict, key, buf, lo: int, hi: int) -> None:
+    def key(self, side: dict, a: np.ndarray):
+        """_memory_key of ``a``: without building its ``__array_interface__`` (1.5-3.4
+        us) where ``a`` is the array object a kept entry of ``side`` holds and its
+        shape, dtype and layout are still the key's (its memory cannot have moved: the
+        entry's reference keeps ``resize`` from reallocating it)."""
+        k = self.ids.get(id(a))
+        if k is not None:
+            e = side.get(k)
+            if (e is not None and e[3] is a and a.shape == k[1] and a.dtype.str == k[3]
+                    and (a.flags.c_contiguous if k[2] is None else a.strides == k[2])):
+                return k
+        return _memory_key(a.__array_interface__)
+
+    def add(self, side: dict, key, buf, lo: int, hi: int, obj) -> None:
         if key in side:
             return
-        side[key] = (buf, lo, hi)
+        side[key] = (buf, lo, hi, obj)
+        self.ids[id(obj)] = key
         self.nbytes += hi - lo
         while len(side) > FRAME_BUFFER_ARRAYS or (self.nbytes > FRAME_BUFFER_BYTES and len(side) > 1):
             old = next(iter(side))
             if old == key:
                 break
-            b, l0, h0 = side.pop(old)
+            b, l0, h0, o = side.pop(old)
+            if self.ids.get(id(o)) == old:
+                del self.ids[id(o)]
             self.nbytes -= h0 - l0
             b.release()
 
     def release(self) -> None:
         for side in (self.src, self.dst):
-            for b, _, _ in side.values():
+            for b, _, _, _ in side.values():
                 b.release()
             side.clear()
+        self.ids.clear()
         self.args, self.nbytes = None, 0
 
 
@@ -1198,12 +1218,15 @@ class Undistorter:
         without ``out``."""
         fast = self._fast
         if fast is not None and type(image) is np.ndarray and type(out) is np.ndarray:
-            ki = _memory_key(image.__array_interface__)
-            ko = _memory_key(out.__array_interface__)
             cl = self._cl
             with self._lock:
-                s = fast.src.get(ki) if self._fast is fast else None
-                d = fast.dst.get(ko) if s is not None else None
+                s = d = None
+                if self._fast is fast and out.flags.writeable:
+                    ki = fast.key(fast.src, image)
+                    s = fast.src.get(ki)
+                    if s is not None:
+                        ko = fast.key(fast.dst, out)
+                        d = fast.dst.get(ko)
                 if d is not None and (s[2] <= d[1] or d[2] <= s[1]):     # not overlapping
                     try:
                         if fast.args != (ki, ko):
@@ -1344,8 +1367,8 @@ class Undistorter:
             if keep:
                 if fast is None:
                     self._fast = fast = _Frames((gsize, lsize))
-                fast.add(fast.src, ki, src_g, s0, s0 + src.nbytes)
-                fast.add(fast.dst, ko, dst_g, o0, o0 + out.nbytes)
+                fast.add(fast.src, ki, src_g, s0, s0 + src.nbytes, src)
+                fast.add(fast.dst, ko, dst_g, o0, o0 + out.nbytes, out)
                 fast.args = (ki, ko)
                 kept = True
         finally:

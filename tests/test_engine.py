@@ -267,6 +267,32 @@ def test_auto_takes_a_higher_order_inverse_where_it_saves_steps(device, caplog, 
     assert not any("Newton steps" in r.getMessage() for r in caplog.records)
 
 
+def test_auto_chains_higher_order_inverses_while_they_save_steps(device, monkeypatch):
+    """Framed to fit, the suite's wide lens at 384x288 needs 4 Newton steps with R3P2
+    (measured 9.8e-3 px on the dense lattice); the search takes an inverse with two more
+    radial terms, then starts again from it (R5, R7, R9: up to MAX_TERMS), each round
+    keeping the lattice layout, while a round saves steps within the bound the plan's
+    inverse set: R9P3 with 1 step (measured 9.6e-3 px).  The exact reference is computed
+    once for all the candidates (cached by the forward model and the frame)."""
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    cal = suite_calibration("wide", (384, 288))
+    with monkeypatch.context() as m:
+        m.setattr(engine_mod, "HIGHER_INVERSE", 0)
+        plain = Undistorter(cal, framing="fit", device=device)
+    if plain.pixels_per_item != 64:
+        pytest.skip("the lattice is for CPU devices")
+    calls = []
+    real = engine_mod.invert
+    monkeypatch.setattr(engine_mod, "invert", lambda *a, **k: calls.append(1) or real(*a, **k))
+    u = Undistorter(cal, framing="fit", device=device)
+    assert plain.refine == 4 and u.refine < 4 and len(u.inverse.radial) > 5     # two rounds or more
+    assert u._extra_options == plain._extra_options
+    err, err0 = u.mapping_error["max_px"], plain.mapping_error["max_px"]
+    assert err <= engine_mod.REFINE_TOLERANCE_PX and err <= max(1.25 * err0, 2.5e-3)
+    assert calls == []                           # the reference of `plain` served every candidate
+
+
 @pytest.mark.parametrize("size", [(128, 96), (300, 180)])
 def test_auto_refine_takes_more_steps_for_a_wide_lens_framed_to_fit(device, size, monkeypatch):
     """framing='fit' on a wide lens refits the closed form over a wider field,

@@ -382,8 +382,12 @@ def _reference(forward: BrownModel, inverse: BrownModel, size, scale: float, str
     strided output frame.  Newton starts from the float64 closed-form
     inverse (the thesis's "guess and refine"), which converges in about half
     the iterations of the default start; ``invert`` only reports a point as
-    converged where the residual is below 1e-10 px and the map does not fold."""
-    key = (_model_key(forward), _model_key(inverse), tuple(size), float(scale), stride)
+    converged where the residual is below 1e-10 px and the map does not fold.
+    Cached by the forward model and the frame, not by the start: the higher-order
+    inverses refine='auto' tries measure against the one the plan's inverse
+    started (it took 1.2-2.2 s a candidate on the wide lens with a zero-order
+    gain framed to fit, 1280x960)."""
+    key = (_model_key(forward), tuple(size), float(scale), stride)
     with _auto_lock:
         hit = _ref_cache.get(key)
     if hit is not None:
@@ -860,19 +864,46 @@ class Undistorter:
         and a step costs more than two terms of the closed form (on the CPU lattice
         the steps, with any angular gain, run at its points; elsewhere at every
         pixel).  Its float64 twin with one step fewer decides first whether it is
-        worth building.  Sets the plan, the inverse, the steps, the build options
-        and the mapping error; leaves them as they were otherwise."""
-        key = ("higher",) + self._auto_key() + (self.framing,)
-        with _auto_lock:
-            hit = _auto_cache.get(key, False)
-        if hit is False:
-            hit = self._higher_inverse_search()
+        worth building.  On Brown calibrations a taken inverse is the start of the
+        next round (two more radial terms again, up to MAX_TERMS), while rounds save
+        steps, all held to the bound the plan's inverse set; the first round chooses
+        the lattice layout again for its inverse, the later ones keep it (one build:
+        the interpolation error is the layout's, the steps' share is what falls).
+        Measured on the suite's wide lenses framed to fit at 1280x960: R5P2 with 3
+        steps -> R7P2 with 2, the same error, kernel 1.025x (no gain) and 1.075x
+        (first-order gain).  Sets the plan, the
+        inverse, the steps, the build options and the mapping error; leaves them as
+        they were otherwise."""
+        bound = self._higher_inverse_bound()
+        first = True
+        while True:
+            key = ("higher",) + self._auto_key() + (self.framing, bound)
             with _auto_lock:
-                _auto_cache[key] = hit
-        if hit is not None:
+                hit = _auto_cache.get(key, False)
+            if hit is False:
+                hit = self._higher_inverse_search(bound, relayout=first)
+                with _auto_lock:
+                    _auto_cache[key] = hit
+            if hit is None:
+                return
             self.plan = self.plan.with_inverse(hit)
             self.inverse = hit
             self.refine, self._mapping_error = self._auto_refine(warn=False)   # cached by the search
+            if self.refine == 0 or isinstance(hit, FisheyeInverse):     # (6 terms m: the kernel's most)
+                return
+            first = False
+
+    def _higher_inverse_bound(self) -> float:
+        """The worst-case error (px) a higher-order inverse may have to be taken: at most
+        REFINE_TOLERANCE_PX, and at most max(HIGHER_INVERSE_ERROR_RATIO x the current
+        choice's, HIGHER_INVERSE_ERROR_PX), except where the current choice left the
+        lattice (or its gain) because it missed the tolerance there: its error is then
+        not what auto chose but what the per-pixel fallback happened to give, and a
+        candidate is held to the tolerance, as every layout auto takes is."""
+        if any(o.startswith(("-DNO_LATTICE", "-DNO_GAIN_LATTICE")) for o in self._extra_options):
+            return REFINE_TOLERANCE_PX
+        return min(REFINE_TOLERANCE_PX, max(HIGHER_INVERSE_ERROR_RATIO * self._mapping_error["max_px"],
+                                            HIGHER_INVERSE_ERROR_PX))
 
     def _higher_inverse_candidates(self):
         """(name, fit) pairs, in the order _higher_inverse_search tries them: ``fit()``
@@ -904,22 +935,19 @@ class Undistorter:
                 grid=HIGHER_INVERSE_GRID).model))
         return out
 
-    def _higher_inverse_search(self):
-        """The inverse _auto_higher_inverse takes, or None (the state restored).
+    def _higher_inverse_search(self, bound: float, relayout: bool = True):
+        """The inverse _auto_higher_inverse takes, or None (the state restored): one
+        that needs fewer steps than the current one, within ``bound`` px; with
+        ``relayout`` the steps and lattice layout chosen for it afresh
+        (_auto_refine), else the fewest steps with the current layout (its twin
+        within ``bound`` first, then built and measured; the choice cached as
+        _auto_refine's for the new inverse).
         Tried in order, while none is taken (_higher_inverse_candidates): Brown,
         HIGHER_INVERSE more radial terms, then also one more tangential term (P3:
         the P1 P2 terms scaled radially) where there are P1 P2; the fisheye
         families, HIGHER_INVERSE more m_i fitted for the worst case."""
         saved = (self.plan, self.inverse, list(self._extra_options), self.refine,
                  self._mapping_error)
-        bound = min(REFINE_TOLERANCE_PX,
-                    max(HIGHER_INVERSE_ERROR_RATIO * saved[4]["max_px"], HIGHER_INVERSE_ERROR_PX))
-        if any(o.startswith(("-DNO_LATTICE", "-DNO_GAIN_LATTICE")) for o in saved[2]):
-            # the plan's inverse left the lattice (or its gain) because it missed the
-            # tolerance there, so its error is not what auto chose but what the per-pixel
-            # fallback happened to give: a candidate is held to the tolerance, as every
-            # layout auto takes is
-            bound = REFINE_TOLERANCE_PX
         try:
             for spec, fit in self._higher_inverse_candidates():
                 try:
@@ -932,7 +960,8 @@ class Undistorter:
                 twin = self._twin_max_error(saved[3] - 1)     # with the chosen lattice layout
                 if twin is None or not twin <= bound:
                     continue
-                r, err = self._auto_refine(warn=False)
+                r, err = self._auto_refine(warn=False) if relayout else \
+                    self._steps_within(bound, saved[3])
                 if r < saved[3] and err["max_px"] <= bound:
                     log.debug("refine='auto': a %s inverse needs %d Newton steps (%.3g px), the "
                               "plan's %d (%.3g px)", spec, r, err["max_px"], saved[3],
@@ -942,6 +971,22 @@ class Undistorter:
         finally:
             (self.plan, self.inverse, self._extra_options, self.refine,
              self._mapping_error) = saved
+
+    def _steps_within(self, bound: float, below: int):
+        """(refine, mapping error) with the current inverse and extra options: the
+        fewest steps under ``below`` whose float64 twin and then measured error are
+        within ``bound`` px, cached as _auto_refine's choice; (``below``, None) where
+        there are none."""
+        for r in range(below):
+            twin = self._twin_max_error(r)
+            if twin is None or not twin <= bound:
+                continue
+            err = self._measure(self._build(r, image=False), r)
+            if err["max_px"] <= bound:
+                with _auto_lock:
+                    _auto_cache[self._auto_key()] = (r, dict(err), list(self._extra_options))
+                return r, err
+        return below, None
 
     def _auto_direct_lattice(self):
         """refine='auto' for an OpenCV calibration (no Newton steps): the

@@ -218,6 +218,30 @@ def test_inverse_with_a_gain(gain):
     assert mapping_error(plain.model, f, SMALL, 1.0, stride=2)["max_px"] > 2 * e["max_px"]
 
 
+@pytest.mark.parametrize("gain", [None, Gain("first-order", {"a": 0.004, "b": 2.5, "c": 1.0,
+                                                           "alpha": 1.0})])
+def test_minimax_inverse_lowers_the_worst_case(gain):
+    """fit_inverse(objective="max"): the linear terms refitted at the fitted gain by
+    Lawson's reweighting (minimax_lstsq), for the smallest worst case over the grid,
+    which is what the engine's tolerance bounds; least squares keeps the smallest RMS.
+    The strong lens framed to fit (R5P2): the worst case over every 2nd output pixel
+    falls to less than three quarters (measured 0.37x, 0.42x with the gain), checked
+    against this file's own exact inverse."""
+    f = BrownModel(strong_lens().centre, strong_lens().radial, strong_lens().tangential,
+                   gain or Gain())
+    ls = fit_inverse(f, LARGE, "fit", spec="R5P2", grid=64)
+    mm = fit_inverse(f, LARGE, "fit", spec="R5P2", grid=64, objective="max")
+    assert mm.model.gain == ls.model.gain and mm.domain == ls.domain
+    assert mm.stats["grid_max_px"] < 0.75 * ls.stats["grid_max_px"]
+    assert mm.stats["grid_rms_px"] >= ls.stats["grid_rms_px"]
+    scale = ls.domain["scale"]
+    a, _ = own_error(ls.model, f, LARGE, scale, stride=2)
+    b, _ = own_error(mm.model, f, LARGE, scale, stride=2)
+    assert b < 0.75 * a, (a, b)
+    with pytest.raises(ValueError, match="objective: expected 'rms' or 'max'"):
+        fit_inverse(f, LARGE, "fit", spec="R5P2", objective="minimax")
+
+
 def test_inverse_with_p3_uses_variable_projection():
     f = mild_lens(tangential=(4e-7, -3e-7, 2e-6))
     fit = fit_inverse(f, SMALL, "same", spec="R3P3")

@@ -646,33 +646,6 @@ class FisheyeInverse:
 #: the closed-form inverse's ``m_i`` the kernel holds (kernels/models/fisheye.cl:
 #: FINV_M1..FINV_M6)
 INVERSE_TERMS = 6
-#: rounds of Lawson's reweighting in ``fit_closed_form_inverse(objective="max")``:
-#: measured on the real 180-degree division fisheye (``same`` framing, 6 terms), the
-#: worst case 0.620 px (least squares) -> 0.0548 px after 10 rounds, 0.0545 after 30
-MINIMAX_ITERATIONS = 20
-
-
-def _lawson(A, b, m):
-    """Lawson's algorithm for the minimax (L-infinity) solution of ``A m ~ b``,
-    started from the least-squares ``m``: the row weights (the square roots of
-    Lawson's weights) are multiplied by the square root of each residual's share of
-    the largest one (floored at 1e-6 so that no row drops out), then the weighted
-    least squares is solved again; the iterate with the smallest worst-case
-    residual is returned."""
-    best, best_max = m, float(np.max(np.abs(A @ m - b)))
-    s = np.ones(len(b))
-    for _ in range(MINIMAX_ITERATIONS):
-        res = np.abs(A @ m - b)
-        top = float(res.max())
-        if not top > 0:
-            break
-        s = s * np.sqrt(res / top + 1e-6)
-        s /= s.max()
-        m, *_ = np.linalg.lstsq(A * s[:, None], b * s, rcond=None)
-        worst = float(np.max(np.abs(A @ m - b)))
-        if worst < best_max:
-            best, best_max = m, worst
-    return best
 
 
 def fit_closed_form_inverse(forward: FisheyeModel, px, py, n_terms: int = 4,
@@ -685,12 +658,11 @@ def fit_closed_form_inverse(forward: FisheyeModel, px, py, n_terms: int = 4,
     ``objective``: ``"rms"`` (linear least squares: the smallest RMS radius
     error at the points, what ``unbend calibrate`` stores) or ``"max"`` (the
     smallest worst-case radius error, approached by Lawson's iteratively
-    reweighted least squares, :data:`MINIMAX_ITERATIONS` rounds: each point's
-    weight multiplied by its residual; the round with the smallest worst case
-    is kept).  The worst case is what the engine's 0.01 px tolerance bounds:
-    on a fisheye frame it is several times smaller than the least-squares
-    fit's, for an RMS somewhat larger (``refine="auto"`` fits such an inverse
-    where it saves Newton steps).
+    reweighted least squares: :func:`unbend.calib.inverse.minimax_lstsq`).
+    The worst case is what the engine's 0.01 px tolerance bounds: on a
+    fisheye frame it is several times smaller than the least-squares fit's,
+    for an RMS somewhat larger (``refine="auto"`` fits such an inverse where
+    it saves Newton steps).
 
     Returns ``(FisheyeInverse, stats)`` with ``stats`` the residual error at
     the points (Euclidean distance to the exact inverse, px: RMS and max) and
@@ -730,7 +702,9 @@ def fit_closed_form_inverse(forward: FisheyeModel, px, py, n_terms: int = 4,
         A = A / sc
         m, *_ = np.linalg.lstsq(A, b, rcond=None)
         if objective == "max":
-            m = _lawson(A, b, m)
+            from .inverse import minimax_lstsq
+
+            m = minimax_lstsq(A, b, m)
         coeffs = tuple(float(v) for v in m / sc)
     inv = FisheyeInverse(forward.kind, forward.centre, L, coeffs, float(base))
     xi, yi = inv.apply(px[ok], py[ok])

@@ -296,6 +296,42 @@ class InverseFit:
     stats: dict = field(default_factory=dict)
 
 
+#: rounds of Lawson's reweighting in the fits for the smallest worst case
+#: (``objective="max"``: fit_inverse, fisheye.fit_closed_form_inverse): measured on the
+#: real 180-degree division fisheye (``same`` framing, 6 terms), the worst case 0.620 px
+#: (least squares) -> 0.0548 px after 10 rounds, 0.0545 after 30
+MINIMAX_ITERATIONS = 20
+
+
+def minimax_lstsq(A, b, m, points: int | None = None):
+    """Lawson's algorithm for the minimax solution of ``A m ~ b``, started from the
+    least-squares ``m``: each point's weight is multiplied by its residual's share of
+    the largest (the row weights, the square roots of Lawson's weights, by its square
+    root; floored at 1e-6 so that no point drops out), and the weighted least squares
+    solved again, MINIMAX_ITERATIONS times; the iterate with the smallest worst case
+    is returned.  ``points``: the rows are the x equations of ``points`` points then
+    their y equations, and a point's residual is the length of its pair (its error in
+    pixels); None: each row is a point."""
+    def worst(m):
+        r = np.abs(A @ m - b)
+        return np.hypot(r[:points], r[points:]) if points else r
+    best, best_max = m, float(np.max(worst(m)))
+    s = np.ones(points or len(b))
+    for _ in range(MINIMAX_ITERATIONS):
+        res = worst(m)
+        top = float(res.max())
+        if not top > 0:
+            break
+        s = s * np.sqrt(res / top + 1e-6)
+        s /= s.max()
+        rows = np.concatenate([s, s]) if points else s
+        m, *_ = np.linalg.lstsq(A * rows[:, None], b * rows, rcond=None)
+        w = float(np.max(worst(m)))
+        if w < best_max:
+            best, best_max = m, w
+    return best
+
+
 def _design(xi, yi, n_radial: int, gain: Gain, hi_tang: np.ndarray):
     """Columns of the linear inverse model in normalised coordinates.
 
@@ -327,7 +363,7 @@ def _design(xi, yi, n_radial: int, gain: Gain, hi_tang: np.ndarray):
 
 def fit_inverse(forward: BrownModel, size, framing: str = "same", spec: ModelSpec | str = "R3P2",
                 scale: float | None = None, gain: str | None = None, points=None,
-                grid: int = 256) -> InverseFit:
+                grid: int = 256, objective: str = "rms") -> InverseFit:
     """Fit the closed-form inverse of ``forward`` for one framing.
 
     Parameters
@@ -344,10 +380,16 @@ def fit_inverse(forward: BrownModel, size, framing: str = "same", spec: ModelSpe
         the output domain are added to the grid.
     grid : samples per axis of the fitting grid over the output frame
         (its edges included).
+    objective : ``"rms"`` (least squares: the thesis' fit, what ``unbend
+        calibrate`` stores) or ``"max"`` (then the linear terms refitted at the
+        fitted gain for the smallest worst-case error, :func:`minimax_lstsq`:
+        what ``refine="auto"`` tries where that saves Newton steps).
 
     Returns an :class:`InverseFit`.  Raises :class:`ConvergenceError` when
     the forward model cannot be inverted on the grid (it folds over).
     """
+    if objective not in ("rms", "max"):
+        fail("objective", "'rms' or 'max'", objective)
     if isinstance(spec, str):
         spec = parse_model_name(spec)
     if spec.free_centre:
@@ -428,6 +470,10 @@ def fit_inverse(forward: BrownModel, size, framing: str = "same", spec: ModelSpe
     else:
         theta = theta0
     beta, resid, gn, hi = solve(theta)
+    if objective == "max":
+        A = _design(xi, yi, spec.n_radial, gn, hi)
+        beta = minimax_lstsq(A, b, beta, points=px.size)
+        resid = A @ beta - b
     n = spec.n_radial
     radial = tuple(float(beta[i]) / L ** (2 * (i + 1)) for i in range(n))
     tang: tuple[float, ...] = ()

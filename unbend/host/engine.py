@@ -855,7 +855,8 @@ class Undistorter:
         """refine='auto', Brown and fisheye-family calibrations, after the steps were
         chosen with the plan's inverse: the inverse refitted with HIGHER_INVERSE more
         terms (Brown: radial, the same tangential terms and gain kind, then one
-        tangential term more, calib.inverse.fit_inverse; the fisheye families: m_i,
+        tangential term more, calib.inverse.fit_inverse, by least squares and then
+        for the smallest worst case; the fisheye families: m_i,
         fitted for the worst case, calib.fisheye.fit_closed_form_inverse; over the
         same framing and scale) is taken where it needs fewer Newton steps within
         REFINE_TOLERANCE_PX and its worst-case error is at most
@@ -926,13 +927,16 @@ class Undistorter:
         specs = [(nr + HIGHER_INVERSE, nt)] + ([(nr + HIGHER_INVERSE, nt + 1)] if nt >= 2 else [])
         gain = getattr(getattr(inv, "gain", None), "kind", None)
         out = []
-        for r_terms, t_terms in specs:
-            if r_terms > MAX_TERMS or t_terms > MAX_TERMS:
-                continue
-            spec = f"R{r_terms}" + (f"P{t_terms}" if t_terms else "")
-            out.append((spec, lambda spec=spec: fit_inverse(
-                self.forward, self.size, self.framing, spec=spec, gain=gain, scale=self.scale,
-                grid=HIGHER_INVERSE_GRID).model))
+        for objective in ("rms", "max"):       # least squares first, then the worst case
+            for r_terms, t_terms in specs:
+                if r_terms > MAX_TERMS or t_terms > MAX_TERMS:
+                    continue
+                spec = f"R{r_terms}" + (f"P{t_terms}" if t_terms else "")
+                out.append((spec + ("" if objective == "rms" else " (minimax)"),
+                            lambda spec=spec, objective=objective: fit_inverse(
+                                self.forward, self.size, self.framing, spec=spec, gain=gain,
+                                scale=self.scale, grid=HIGHER_INVERSE_GRID,
+                                objective=objective).model))
         return out
 
     def _higher_inverse_search(self, bound: float, relayout: bool = True):
@@ -944,8 +948,9 @@ class Undistorter:
         _auto_refine's for the new inverse).
         Tried in order, while none is taken (_higher_inverse_candidates): Brown,
         HIGHER_INVERSE more radial terms, then also one more tangential term (P3:
-        the P1 P2 terms scaled radially) where there are P1 P2; the fisheye
-        families, HIGHER_INVERSE more m_i fitted for the worst case."""
+        the P1 P2 terms scaled radially) where there are P1 P2, by least squares,
+        then the same two fitted for the worst case (fit_inverse(objective="max"));
+        the fisheye families, HIGHER_INVERSE more m_i fitted for the worst case."""
         saved = (self.plan, self.inverse, list(self._extra_options), self.refine,
                  self._mapping_error)
         try:

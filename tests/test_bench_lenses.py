@@ -98,6 +98,12 @@ def test_lens_bench_smoke(device, tmp_path, capsys):
         assert c["agreement_with_cv2"]["max_abs"] <= 1
     assert rep["cases"][1]["refine"] == 0                        # OpenCV: exact closed form
     assert rep["cases"][3]["refine"] == 0
+    # the closed form each engine evaluates: Brown's shape, the fisheye family's terms,
+    # none for the OpenCV imports (evaluated as they are)
+    models = [c["inverse_model"] for c in rep["cases"]]
+    assert models[0].startswith("R") and models[0].endswith("+sine")
+    assert models[1] is None and models[3] is None
+    assert models[2].startswith("kannala-brandt M") and models[4].startswith("R3P2")
     text = capsys.readouterr().out
     assert text == md.read_text()
     assert "| wide-sine | 64x48 | gray8 |" in text and "| mine.json |" in text

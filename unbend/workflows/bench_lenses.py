@@ -333,6 +333,7 @@ def run_lens_bench(lenses=("all",), calibrations=(), size=None, cases=None,
             report["cases"].append({
                 "lens": name, "case": case, "size": list(lens_size), "channels": channels,
                 "dtype": np.dtype(dtype).name, "refine": int(und.refine),
+                "inverse_model": info.get("inverse_model"),
                 "newton_lattice": bool(und.newton_lattice),
                 "vector_width": info["vector_width"], "pixels_per_item": info["pixels_per_item"],
                 "features": info.get("features"),
@@ -410,7 +411,7 @@ def format_lens_markdown(report: dict) -> str:
         "to back) [its quartiles], and the ratio of the medians. Times: medians, ms. Mapping "
         "error: kernel positions vs the float64 inverse, over every pixel of the output frame.",
         "",
-        "| lens | size | format | refine | e2e | kernel | e2e, ratio of medians | unbend e2e ms "
+        "| lens | size | format | refine, inverse | e2e | kernel | e2e, ratio of medians | unbend e2e ms "
         "| kernel ms | cv2.remap ms | mapping error max px | RMS px |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -422,8 +423,9 @@ def format_lens_markdown(report: dict) -> str:
         lat = (f" ({dense}2-D lattice)" if "lattice_rows" in feats else
                f" ({dense}full lattice)" if "lattice_full" in feats else
                " (lattice)" if c["newton_lattice"] else "")
+        inv = f", {c['inverse_model']}" if c.get("inverse_model") else ""
         lines.append(
-            f"| {c['lens']} | {c['size'][0]}x{c['size'][1]} | {c['case']} | {c['refine']}{lat} "
+            f"| {c['lens']} | {c['size'][0]}x{c['size'][1]} | {c['case']} | {c['refine']}{lat}{inv} "
             f"| {_x(P['e2e'])} [{P['e2e_q25']:.2f}-{P['e2e_q75']:.2f}] "
             f"| {_x(P['kernel'])} [{P['kernel_q25']:.2f}-{P['kernel_q75']:.2f}] "
             f"| {_x(R['e2e'])} | {S['unbend_e2e']['median_ms']:.2f} "

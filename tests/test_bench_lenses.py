@@ -109,6 +109,24 @@ def test_lens_bench_smoke(device, tmp_path, capsys):
     assert "| wide-sine | 64x48 | gray8 |" in text and "| mine.json |" in text
 
 
+def test_lens_bench_framing(device, tmp_path):
+    """--framing fit: the suite's Brown and fisheye lenses framed to fit, each within
+    the tolerance; an OpenCV import stays 'same' (its new camera matrix frames it), and
+    each case says which it had.  Without --lenses / --lens the option is refused."""
+    from unbend.cli.main import main
+
+    out = tmp_path / "fit.json"
+    rc = main(["bench", "--lenses", "wide,division,opencv-rational", "--framing", "fit",
+               "--sizes", "128x96", "--cases", "gray8", "--repeats", "1", "--warmup", "0",
+               "--json-out", str(out), "-q", "--device", str(device)])
+    assert rc == 0
+    rep = json.loads(out.read_text())
+    assert rep["settings"]["framing"] == "fit"
+    assert [c["framing"] for c in rep["cases"]] == ["fit", "fit", "same"]
+    assert all(c["mapping_error"]["max_px"] <= 0.01 for c in rep["cases"])
+    assert main(["bench", "--framing", "fit", "--quick", "-q"]) == 2
+
+
 def test_lens_bench_cli_rejects_bad_options(tmp_path, capsys):
     from unbend.cli.main import main
 

@@ -41,6 +41,9 @@ def add_arguments(p) -> None:
     p.add_argument("--lens", action="append", default=None, metavar="CAL.json",
                    help="add a calibration file of your own to the lens-suite bench (at its own "
                         "image size; repeatable; alone it runs only these)")
+    p.add_argument("--framing", default=None, choices=("same", "fit", "fill"),
+                   help="with --lenses / --lens: the engines' framing (default same; OpenCV "
+                        "imports are always 'same')")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     add_device_option(p)
 
@@ -74,6 +77,8 @@ def run(args) -> int:
     say = None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
     if args.lenses is not None or args.lens:
         return _run_lenses(args, cases, say)
+    if args.framing is not None:
+        raise UnbendError("--framing goes with --lenses or --lens (the lens-suite bench)")
     report = run_bench(sizes=sizes, cases=cases, repeats=args.repeats, warmup=args.warmup,
                        device=args.device, quick=args.quick, progress=say)
     text = format_markdown(report)
@@ -134,6 +139,7 @@ def _run_lenses(args, cases, say) -> int:
             raise UnbendError(f"{p}: --lens: no such calibration file")
         load_calibration(p)          # a bad file fails here, naming itself, before any timing
     report = run_lens_bench(names, args.lens or (), size=size, cases=cases, repeats=args.repeats,
-                            warmup=args.warmup, device=args.device, quick=args.quick, progress=say)
+                            warmup=args.warmup, device=args.device, quick=args.quick, progress=say,
+                            framing=args.framing or "same")
     _write_outputs(args, report, format_lens_markdown(report), write_json)
     return 0

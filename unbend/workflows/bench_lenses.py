@@ -230,7 +230,7 @@ def _lens_record(name: str, cal: Calibration, source: str | None) -> dict:
 
 def run_lens_bench(lenses=("all",), calibrations=(), size=None, cases=None,
                    repeats: int | None = None, warmup: int | None = None, device=None,
-                   quick: bool = False, progress=None) -> dict:
+                   quick: bool = False, progress=None, framing: str = "same") -> dict:
     """Run the lens-suite benchmark and return the report (a JSON-ready dict).
 
     ``lenses``: suite names (:func:`parse_lenses`), may be empty when
@@ -240,8 +240,14 @@ def run_lens_bench(lenses=("all",), calibrations=(), size=None, cases=None,
     320x240).  ``cases``: pixel formats (default :data:`DEFAULT_CASES`).
     ``repeats`` / ``warmup``: timed and untimed rounds (default 15 / 3;
     ``quick``: 3 / 1).  ``device``: as ``Undistorter``'s (a profiling queue
-    is made on it).  ``progress``: a callable taking a message.
+    is made on it).  ``progress``: a callable taking a message.  ``framing``:
+    the engines' (``same``, ``fit``, ``fill``; OpenCV imports are always ``same``,
+    their new camera matrix frames them: each case records its own).
     """
+    from ..calib.inverse import FRAMINGS
+
+    if framing not in FRAMINGS:
+        raise ValueError(f"framing: expected one of {', '.join(FRAMINGS)}, got {framing!r}")
     import cv2
     import pyopencl as cl
 
@@ -283,7 +289,7 @@ def run_lens_bench(lenses=("all",), calibrations=(), size=None, cases=None,
             "mapping_error": "Undistorter.mapping_error: Euclidean distance (source px) between "
                              "the kernel's source positions and the exact float64 inverse; RMS "
                              "and max over every pixel of the output frame (a stride beyond 4 MP)",
-            "border": "constant 0", "framing": "same", "interpolation": "bilinear",
+            "border": "constant 0", "framing": framing, "interpolation": "bilinear",
             "refine": "auto",
         },
         "lenses": [],
@@ -301,7 +307,8 @@ def run_lens_bench(lenses=("all",), calibrations=(), size=None, cases=None,
         for case in case_names:
             channels, dtype = CASES[case]
             say(f"{name} {case}: build (refine auto)")
-            und = Undistorter(cal, channels=channels, dtype=dtype, device=queue)
+            fr = framing if cal.opencv is None else "same"
+            und = Undistorter(cal, channels=channels, dtype=dtype, device=queue, framing=fr)
             err = und.mapping_error
             map_x, map_y = und.maps()
             img = _test_image(lens_size, channels, dtype)
@@ -333,7 +340,7 @@ def run_lens_bench(lenses=("all",), calibrations=(), size=None, cases=None,
             report["cases"].append({
                 "lens": name, "case": case, "size": list(lens_size), "channels": channels,
                 "dtype": np.dtype(dtype).name, "refine": int(und.refine),
-                "inverse_model": info.get("inverse_model"),
+                "inverse_model": info.get("inverse_model"), "framing": fr,
                 "newton_lattice": bool(und.newton_lattice),
                 "vector_width": info["vector_width"], "pixels_per_item": info["pixels_per_item"],
                 "features": info.get("features"),
@@ -405,6 +412,7 @@ def format_lens_markdown(report: dict) -> str:
         f"; PoCL target {env.get('pocl_target')}; OpenCV {env['opencv']} "
         f"({env['opencv_threads']} threads); {env['date']}; load average "
         f"{report.get('loadavg_start')} -> {report.get('loadavg_end')}.",
+        f"Framing {st.get('framing', 'same')!r} (OpenCV imports: 'same'). "
         f"{st['repeats']} timed rounds after {st['warmup']} warm-up, unbend and cv2.remap "
         "interleaved. Ratios: **cv2.remap (CV_32FC1 maps from the engine's maps()) / unbend**, "
         "> 1: unbend faster; the median over the rounds of each round's ratio (the two run back "

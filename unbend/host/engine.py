@@ -870,11 +870,11 @@ class Undistorter:
         steps, all held to the bound the plan's inverse set; the first round chooses
         the lattice layout again for its inverse, the later ones keep it (one build:
         the interpolation error is the layout's, the steps' share is what falls).
-        Measured on the suite's wide lenses framed to fit at 1280x960: R5P2 with 3
-        steps -> R7P2 with 2, the same error, kernel 1.025x (no gain) and 1.075x
-        (first-order gain).  Sets the plan, the
-        inverse, the steps, the build options and the mapping error; leaves them as
-        they were otherwise."""
+        Measured on the suite's wide lenses framed to fit at 1280x960 (each gain kind):
+        R3P2 with 4 steps -> R7P2 with 2 or, with the worst-case fits, R9P2 / R9P3 with
+        1, kernel 1.05-1.51x (bench/results/ab-higher-inverse-chain-fit-1280x960.md).
+        Sets the plan, the inverse, the steps, the build options and the mapping error;
+        leaves them as they were otherwise."""
         bound = self._higher_inverse_bound()
         first = True
         while True:

@@ -243,7 +243,7 @@ FISH180 = DivisionModel((167.15, 148.75), (-1.70, -1.50), norm=0.5 * math.hypot(
 def test_minimax_closed_form_lowers_the_worst_case():
     """fit_closed_form_inverse(objective="max"): Lawson's reweighting trades RMS for the worst
     case, which is what the engine's tolerance bounds; least squares keeps the smallest RMS.
-    The kernel holds 6 terms m, and a calibration file with more is refused, naming it."""
+    The kernel holds 10 terms m, and a calibration file with more is refused, naming it."""
     from unbend.calib.reference import output_positions
 
     px, py = output_positions((320, 320), FISH180.centre, 1.0)
@@ -258,13 +258,13 @@ def test_minimax_closed_form_lowers_the_worst_case():
     assert np.nanmax(np.hypot(xi - xd, yi - yd)[ok]) == pytest.approx(s_mm["max_px"], rel=1e-9)
     with pytest.raises(ValueError, match="objective: expected 'rms' or 'max'"):
         fit_closed_form_inverse(FISH180, px, py, objective="minimax")
-    with pytest.raises(ValueError, match="n_terms: expected 0 to 6"):
-        fit_closed_form_inverse(FISH180, px, py, n_terms=7)
+    with pytest.raises(ValueError, match="n_terms: expected 0 to 10"):
+        fit_closed_form_inverse(FISH180, px, py, n_terms=11)
     cal = Calibration((320, 320), FISH180, mm, {"framing": "same", "scale": 1.0}, fisheye=FISH180)
     d = json.loads(json.dumps(cal.to_dict()))
     assert calibration_from_dict(d, "ok.json").inverse.coeffs == mm.coeffs
-    d["inverse"]["m"] = d["inverse"]["m"] + [0.0]
-    with pytest.raises(CalibrationError, match=r"bad\.json: inverse\.m: expected at most 6"):
+    d["inverse"]["m"] = d["inverse"]["m"] + [0.0] * 5
+    with pytest.raises(CalibrationError, match=r"bad\.json: inverse\.m: expected at most 10"):
         calibration_from_dict(d, "bad.json")
 
 
@@ -427,12 +427,13 @@ def test_max_fov_from_calibrate_is_stored_and_used_for_fit_and_fill(tmp_path):
 
 
 def test_auto_takes_a_higher_order_fisheye_inverse_where_it_saves_steps(ctx, monkeypatch):
-    """refine='auto' on a fisheye family tries the closed form with two more terms m, fitted
-    for the worst case (engine.HIGHER_INVERSE_KINDS), and takes it where it needs fewer
-    Newton steps within the tolerance and no more than 1.25x the error: the 180-degree
-    division fisheye at 320x320 needs 2 steps with the stored 4-term least-squares closed
-    form, 1 with the 6-term minimax one (measured 4.95e-3 px both).  The plan and info()
-    carry it; the calibration's own inverse is left as it was; the images agree."""
+    """refine='auto' on a fisheye family tries the closed form with two, four, six more
+    terms m (up to the kernel's 10), fitted for the worst case (engine.HIGHER_INVERSE_KINDS),
+    takes the first that needs fewer Newton steps within the tolerance and no more than
+    1.25x the error, and goes on from it: the 180-degree division fisheye at 320x320 needs
+    2 steps with the stored 4-term least-squares closed form (measured 4.95e-3 px), 1 with
+    the 6-term minimax one, none with 10 terms (5.50e-3 px).  The plan and info() carry
+    it; the calibration's own inverse is left as it was; the images agree."""
     import unbend.host.engine as engine_mod
     from unbend.host.engine import Undistorter
     from _fault_helpers import textured
@@ -445,7 +446,7 @@ def test_auto_takes_a_higher_order_fisheye_inverse_where_it_saves_steps(ctx, mon
         plain = Undistorter(cal)
     u = Undistorter(cal)
     assert (plain.refine, plain.info()["inverse_model"]) == (2, "division M4")
-    assert (u.refine, u.info()["inverse_model"]) == (1, "division M6")
+    assert (u.refine, u.info()["inverse_model"]) == (0, "division M10")
     assert u.plan.inverse is u.inverse and cal.inverse is inv and len(inv.coeffs) == 4
     err, err0 = u.mapping_error["max_px"], plain.mapping_error["max_px"]
     assert err <= engine_mod.REFINE_TOLERANCE_PX and err <= 1.25 * err0

@@ -644,8 +644,8 @@ class FisheyeInverse:
 
 
 #: the closed-form inverse's ``m_i`` the kernel holds (kernels/models/fisheye.cl:
-#: FINV_M1..FINV_M6)
-INVERSE_TERMS = 6
+#: FINV_M1..FINV_M10)
+INVERSE_TERMS = 10
 
 
 def fit_closed_form_inverse(forward: FisheyeModel, px, py, n_terms: int = 4,

@@ -890,7 +890,8 @@ class Undistorter:
             self.plan = self.plan.with_inverse(hit)
             self.inverse = hit
             self.refine, self._mapping_error = self._auto_refine(warn=False)   # cached by the search
-            if self.refine == 0 or isinstance(hit, FisheyeInverse):     # (6 terms m: the kernel's most)
+            if self.refine == 0 or (isinstance(hit, FisheyeInverse)
+                                    and len(hit.coeffs) >= INVERSE_TERMS):   # the kernel's most
                 return
             first = False
 
@@ -911,7 +912,10 @@ class Undistorter:
         returns the candidate inverse for the engine's framing and scale."""
         inv = self.inverse
         if isinstance(inv, FisheyeInverse):
-            n = min(len(inv.coeffs) + HIGHER_INVERSE, INVERSE_TERMS)
+            # HIGHER_INVERSE more terms, then as many more again, up to the kernel's most
+            counts = sorted({min(n, INVERSE_TERMS) for n in
+                             range(len(inv.coeffs) + HIGHER_INVERSE, INVERSE_TERMS + HIGHER_INVERSE,
+                                   HIGHER_INVERSE)})
             fw, (w, h) = self.forward, self.size
             # a grid of the output frame, its last row and column included (the worst
             # case of a radial fit is at the corners)
@@ -919,10 +923,10 @@ class Undistorter:
             rows = np.unique(np.linspace(0, h - 1, min(h, HIGHER_INVERSE_GRID)).round().astype(int))
             px, py = output_positions(self.size, fw.centre, self.scale)
 
-            def fit_fisheye():
+            def fit_fisheye(n):
                 return fit_closed_form_inverse(fw, px[np.ix_(rows, cols)], py[np.ix_(rows, cols)],
                                                n_terms=n, objective="max")[0]
-            return [(f"M{n} (minimax)", fit_fisheye)]
+            return [(f"M{n} (minimax)", lambda n=n: fit_fisheye(n)) for n in counts if HIGHER_INVERSE]
         nr, nt = len(inv.radial), len(inv.tangential)
         specs = [(nr + HIGHER_INVERSE, nt)] + ([(nr + HIGHER_INVERSE, nt + 1)] if nt >= 2 else [])
         gain = getattr(getattr(inv, "gain", None), "kind", None)

@@ -112,6 +112,18 @@
 #ifndef FINV_M6
 #define FINV_M6 0.0f
 #endif
+#ifndef FINV_M7
+#define FINV_M7 0.0f
+#endif
+#ifndef FINV_M8
+#define FINV_M8 0.0f
+#endif
+#ifndef FINV_M9
+#define FINV_M9 0.0f
+#endif
+#ifndef FINV_M10
+#define FINV_M10 0.0f
+#endif
 
 #define FISH_HALF_PI 1.57079632679489662f
 
@@ -139,7 +151,8 @@ INLINE cf tan_poly(const cf t)
 
 INLINE void inverse_displacement(const cf x, const float y, cf *dx, cf *dy)
 {
-    const float m[6] = {FINV_M1, FINV_M2, FINV_M3, FINV_M4, FINV_M5, FINV_M6};
+    const float m[10] = {FINV_M1, FINV_M2, FINV_M3, FINV_M4, FINV_M5, FINV_M6, FINV_M7, FINV_M8,
+                         FINV_M9, FINV_M10};
     const cf r2 = x * x + y * y;
 #if FISH_FAMILY == 0
     const cf w = SQRT_CF(r2) * FINV_W;

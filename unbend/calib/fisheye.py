@@ -57,6 +57,7 @@ from typing import Sequence
 import numpy as np
 
 from .._validate import fail, finite_float
+from .inverse import minimax_lstsq
 from .model import Gain, _poly, check_model_fields
 
 __all__ = [
@@ -702,8 +703,6 @@ def fit_closed_form_inverse(forward: FisheyeModel, px, py, n_terms: int = 4,
         A = A / sc
         m, *_ = np.linalg.lstsq(A, b, rcond=None)
         if objective == "max":
-            from .inverse import minimax_lstsq
-
             m = minimax_lstsq(A, b, m)
         coeffs = tuple(float(v) for v in m / sc)
     inv = FisheyeInverse(forward.kind, forward.centre, L, coeffs, float(base))

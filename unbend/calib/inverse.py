@@ -388,8 +388,23 @@ def fit_inverse(forward: BrownModel, size, framing: str = "same", spec: ModelSpe
     Returns an :class:`InverseFit`.  Raises :class:`ConvergenceError` when
     the forward model cannot be inverted on the grid (it folds over).
     """
-    if objective not in ("rms", "max"):
+    if objective not in OBJECTIVES:
         fail("objective", "'rms' or 'max'", objective)
+    return fit_inverses(forward, size, framing, spec, scale, gain, points, grid, (objective,))[objective]
+
+
+#: fit_inverse's objectives: the smallest RMS, the smallest worst case
+OBJECTIVES = ("rms", "max")
+
+
+def fit_inverses(forward: BrownModel, size, framing: str = "same", spec: ModelSpec | str = "R3P2",
+                 scale: float | None = None, gain: str | None = None, points=None,
+                 grid: int = 256, objectives=OBJECTIVES) -> dict:
+    """:func:`fit_inverse` for several ``objectives`` at once: ``{objective:
+    InverseFit}``.  The exact inverse on the grid and the gain's fit are computed
+    once and shared (the worst-case fit refits the linear terms at the fitted gain)."""
+    if isinstance(objectives, str) or not objectives or any(o not in OBJECTIVES for o in objectives):
+        fail("objectives", "some of 'rms', 'max'", objectives)
     if isinstance(spec, str):
         spec = parse_model_name(spec)
     if spec.free_centre:
@@ -469,29 +484,33 @@ def fit_inverse(forward: BrownModel, size, framing: str = "same", spec: ModelSpe
         theta = sol.x
     else:
         theta = theta0
-    beta, resid, gn, hi = solve(theta)
-    if objective == "max":
-        A = _design(xi, yi, spec.n_radial, gn, hi)
-        beta = minimax_lstsq(A, b, beta, points=px.size)
-        resid = A @ beta - b
+    beta_ls, resid_ls, gn, hi = solve(theta)
     n = spec.n_radial
-    radial = tuple(float(beta[i]) / L ** (2 * (i + 1)) for i in range(n))
-    tang: tuple[float, ...] = ()
-    if spec.n_tangential:
-        tang = (float(beta[n]) / L, float(beta[n + 1]) / L) + tuple(
-            float(pj) / L ** (2 * (j + 1)) for j, pj in enumerate(hi))
-    model = BrownModel(forward.centre, radial, tang, gn)
-    err = np.hypot(resid[: px.size], resid[px.size:]) * L
-    stats = {
-        "grid_rms_px": float(np.sqrt(np.mean(err[:n_grid] ** 2))),
-        "grid_max_px": float(err[:n_grid].max()),
-        "grid_samples": int(n_grid),
-        "calibration_points_used": n_points,
-    }
-    if n_points:
-        stats["points_rms_px"] = float(np.sqrt(np.mean(err[n_grid:] ** 2)))
-        stats["points_max_px"] = float(err[n_grid:].max())
-    return InverseFit(model, {"framing": framing, "scale": scale}, stats)
+    out = {}
+    for objective in objectives:
+        beta, resid = beta_ls, resid_ls
+        if objective == "max":
+            A = _design(xi, yi, spec.n_radial, gn, hi)
+            beta = minimax_lstsq(A, b, beta, points=px.size)
+            resid = A @ beta - b
+        radial = tuple(float(beta[i]) / L ** (2 * (i + 1)) for i in range(n))
+        tang: tuple[float, ...] = ()
+        if spec.n_tangential:
+            tang = (float(beta[n]) / L, float(beta[n + 1]) / L) + tuple(
+                float(pj) / L ** (2 * (j + 1)) for j, pj in enumerate(hi))
+        model = BrownModel(forward.centre, radial, tang, gn)
+        err = np.hypot(resid[: px.size], resid[px.size:]) * L
+        stats = {
+            "grid_rms_px": float(np.sqrt(np.mean(err[:n_grid] ** 2))),
+            "grid_max_px": float(err[:n_grid].max()),
+            "grid_samples": int(n_grid),
+            "calibration_points_used": n_points,
+        }
+        if n_points:
+            stats["points_rms_px"] = float(np.sqrt(np.mean(err[n_grid:] ** 2)))
+            stats["points_max_px"] = float(err[n_grid:].max())
+        out[objective] = InverseFit(model, {"framing": framing, "scale": scale}, stats)
+    return out
 
 
 def mapping_error(inverse: BrownModel, forward: BrownModel, size, scale: float = 1.0,

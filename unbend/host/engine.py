@@ -46,7 +46,7 @@ import numpy as np
 from ..calib.calfile import _spec_name
 from ..calib.fisheye import INVERSE_TERMS, FisheyeInverse, fit_closed_form_inverse
 from ..calib.model import BrownModel
-from ..calib.inverse import fit_inverse, refine_newton
+from ..calib.inverse import fit_inverses, refine_newton
 from ..calib.reference import CHECK_PIXELS, frame_stride, invert, lattice_maps, output_positions
 from ..errors import CalibrationError, ConvergenceError, ImageError, OpenCLError
 from .cache import get_program
@@ -902,7 +902,8 @@ class Undistorter:
         lattice (or its gain) because it missed the tolerance there: its error is then
         not what auto chose but what the per-pixel fallback happened to give, and a
         candidate is held to the tolerance, as every layout auto takes is."""
-        if any(o.startswith(("-DNO_LATTICE", "-DNO_GAIN_LATTICE")) for o in self._extra_options):
+        d = self._defines()
+        if d.get("NO_LATTICE", "0") != "0" or d.get("NO_GAIN_LATTICE", "0") != "0":
             return REFINE_TOLERANCE_PX
         return min(REFINE_TOLERANCE_PX, max(HIGHER_INVERSE_ERROR_RATIO * self._mapping_error["max_px"],
                                             HIGHER_INVERSE_ERROR_PX))
@@ -913,9 +914,9 @@ class Undistorter:
         inv = self.inverse
         if isinstance(inv, FisheyeInverse):
             # HIGHER_INVERSE more terms, then as many more again, up to the kernel's most
-            counts = sorted({min(n, INVERSE_TERMS) for n in
-                             range(len(inv.coeffs) + HIGHER_INVERSE, INVERSE_TERMS + HIGHER_INVERSE,
-                                   HIGHER_INVERSE)})
+            n0 = len(inv.coeffs)
+            counts = [*range(n0 + HIGHER_INVERSE, INVERSE_TERMS, HIGHER_INVERSE),
+                      INVERSE_TERMS] if n0 < INVERSE_TERMS else []
             fw, (w, h) = self.forward, self.size
             # a grid of the output frame, its last row and column included (the worst
             # case of a radial fit is at the corners)
@@ -926,22 +927,24 @@ class Undistorter:
             def fit_fisheye(n):
                 return fit_closed_form_inverse(fw, px[np.ix_(rows, cols)], py[np.ix_(rows, cols)],
                                                n_terms=n, objective="max")[0]
-            return [(f"M{n} (minimax)", lambda n=n: fit_fisheye(n)) for n in counts if HIGHER_INVERSE]
+            return [(f"M{n} (minimax)", lambda n=n: fit_fisheye(n)) for n in counts]
         nr, nt = len(inv.radial), len(inv.tangential)
         specs = [(nr + HIGHER_INVERSE, nt)] + ([(nr + HIGHER_INVERSE, nt + 1)] if nt >= 2 else [])
+        specs = [f"R{r}" + (f"P{t}" if t else "") for r, t in specs if r <= MAX_TERMS and t <= MAX_TERMS]
         gain = getattr(getattr(inv, "gain", None), "kind", None)
-        out = []
-        for objective in ("rms", "max"):       # least squares first, then the worst case
-            for r_terms, t_terms in specs:
-                if r_terms > MAX_TERMS or t_terms > MAX_TERMS:
-                    continue
-                spec = f"R{r_terms}" + (f"P{t_terms}" if t_terms else "")
-                out.append((spec + ("" if objective == "rms" else " (minimax)"),
-                            lambda spec=spec, objective=objective: fit_inverse(
-                                self.forward, self.size, self.framing, spec=spec, gain=gain,
-                                scale=self.scale, grid=HIGHER_INVERSE_GRID,
-                                objective=objective).model))
-        return out
+        fits: dict = {}
+
+        def fit(spec, objective):
+            # both objectives from one fit of the shape (the exact inverse on the grid
+            # and the gain's nonlinear fit shared: calib.inverse.fit_inverses)
+            if spec not in fits:
+                fits[spec] = fit_inverses(self.forward, self.size, self.framing, spec=spec, gain=gain,
+                                          scale=self.scale, grid=HIGHER_INVERSE_GRID)
+            return fits[spec][objective].model
+        # least squares first, then the worst case
+        return [(spec + ("" if objective == "rms" else " (minimax)"),
+                 lambda spec=spec, objective=objective: fit(spec, objective))
+                for objective in ("rms", "max") for spec in specs]
 
     def _higher_inverse_search(self, bound: float, relayout: bool = True):
         """The inverse _auto_higher_inverse takes, or None (the state restored): one

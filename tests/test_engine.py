@@ -1166,8 +1166,8 @@ def _twin_positions(u: Undistorter, refine: int, rows: int = 1, points: int = 16
 # every layout on the bench lens; on the two-step gain lens and the fisheye, the layouts
 # refine="auto" takes first (each case is a cold kernel build, a few seconds on CI)
 _LAYOUTS = [(1, 1, 16, False), (4, 1, 16, False), (4, 3, 16, False), (1, 1, 32, False),
-            (2, 8, 32, False), (4, 3, 8, True)]
-_USUAL = [(4, 3, 16, False), (2, 8, 32, False), (4, 3, 8, True)]
+            (2, 8, 32, False), (4, 3, 8, True), (4, 3, 16, True)]
+_USUAL = [(4, 3, 16, False), (2, 8, 32, False), (4, 3, 8, True), (4, 3, 16, True)]
 
 
 @pytest.mark.parametrize("lens, rows, blocks, points, quad",
@@ -1189,8 +1189,9 @@ def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens, rows, 
     last item stops after its first block).  -DLATTICE_POINTS=32: the dense
     lattice, 32 points per item (the twin with points=32), on every row and on
     every second row.  -DLATTICE_QUAD: the quadratic lattice, second
-    differences along and across rows correcting the interpolation, 8 points
-    per item (the twin with points=8, quad=True), on every 4th row (three
+    differences along and across rows correcting the interpolation, 8 or 16
+    points per item (the twin with points=8 or 16, quad=True; 16: two 8-lane
+    chunks, the differences taken across them), on every 4th row (three
     blocks: the last item's are cut short by the frame, where the correction
     across rows stops)."""
     from unbend.workflows.bench_lenses import suite_calibration
@@ -1280,8 +1281,9 @@ def test_auto_searches_the_steps_for_each_lattice_candidate(device, monkeypatch)
     u = Undistorter(bench_calibration((256, 64)), device=device)
     if u.pixels_per_item != 64:
         pytest.skip("the lattice layout is for CPU devices")
-    first, quad, row, dense2d, dense = (tuple(c) for c in engine_mod.LATTICE_CANDIDATES)
+    first, quad, quad16, row, dense2d, dense = (tuple(c) for c in engine_mod.LATTICE_CANDIDATES)
     twin = {first: [9, 3, 0.3, 0.035, 0.035], quad: [9, 3, 0.3, 0.019, 0.0185],
+            quad16: [9, 3, 0.3, 0.021, 0.021],
             row: [9, 3, 0.3, 0.025, 0.025], dense2d: [9, 3, 0.3, 0.031, 0.0057],
             dense: [9, 3, 0.3, 0.031, 0.0057]}
     kernel = {quad: {3: 0.02, 4: 0.019}, dense2d: {4: 0.0083}}
@@ -1300,7 +1302,7 @@ def test_auto_searches_the_steps_for_each_lattice_candidate(device, monkeypatch)
     r, err = u._auto_refine()
     assert (r, err["max_px"], u._extra_options) == (4, 0.0083, list(dense2d))
     # the quadratic lattice: 3 steps built and missed, 4 not (0.0185 > 0.9 * 0.02); the
-    # 2-D and row lattices: nothing built
+    # 2-D, 16-point quadratic and row lattices: nothing built
     assert measured == [(quad, 3), (dense2d, 4)]
     # a twin within the tolerance is always built, even no better than 0.9x the last
     # measured error (0.0098 > 0.9 * 0.0105)
@@ -1325,15 +1327,16 @@ from unbend.workflows.bench_lenses import suite_calibration
 dev = select_device(sys.argv[1])
 real = E.get_program
 E.get_program = lambda ctx, src, opts=(): real(ctx, src, list(opts) + ["-DCW=16"])
-E.LATTICE_CANDIDATES = (E.QUAD_LATTICE_2D_OPTIONS,)
 E.DIRECT_LATTICE_TOLERANCE_PX = 1.0     # keep it on the fisheye too: the twin is the reference
 size = (1024, 190)
 out = {}
-for lens in ("opencv-fisheye", "bench"):
+for lens, points in (("opencv-fisheye", 8), ("bench", 8), ("bench", 16)):
+    E.LATTICE_CANDIDATES = (E.QUAD_LATTICE_2D_OPTIONS if points == 8 else E.QUAD16_LATTICE_2D_OPTIONS,)
+    E._auto_cache.clear()
     cal = suite_calibration(lens, size)
     u = Undistorter(cal, channels=1, dtype=np.uint8, device=dev)
     if u.pixels_per_item != 64:
-        out[lens] = {"skip": "the lattice is for CPU devices"}
+        out[f"{lens} {points}"] = {"skip": "the lattice is for CPU devices"}
         continue
     if cal.opencv is not None:
         source_at = cal.opencv.distort
@@ -1343,12 +1346,12 @@ for lens in ("opencv-fisheye", "bench"):
             px, py = c[0] + (qx - c[0]) / s, c[1] + (qy - c[1]) / s
             x, y = u.inverse.apply(px, py)
             return refine_newton(u.forward, px, py, x, y, u.refine)
-    tx, ty = lattice_maps(source_at, size, points=8, rows=4, quad=True)
+    tx, ty = lattice_maps(source_at, size, points=points, rows=4, quad=True)
     mx, my = u.maps()
     ok = (np.abs(tx) < 1e4) & (np.abs(ty) < 1e4)
     img = (np.arange(size[0] * size[1]) * 2654435761 % 251).astype(np.uint8).reshape(size[1], size[0])
     ref = to_dtype(remap_bilinear(img, tx, ty, u.border, u.border_value), np.uint8)
-    out[lens] = {"features": u.features, "options": u._extra_options, "refine": u.refine,
+    out[f"{lens} {points}"] = {"features": u.features, "options": u._extra_options, "refine": u.refine,
                  "maps": float(max(np.abs(mx - tx)[ok].max(), np.abs(my - ty)[ok].max())),
                  "lsb": int(np.abs(u(img).astype(int) - ref.astype(int)).max())}
 print(json.dumps(out))
@@ -1357,11 +1360,12 @@ print(json.dumps(out))
 
 def test_quad_lattice_with_16_lane_coordinates_matches_its_twin(device):
     """The quadratic lattice with 16-lane coordinates (CW 16, the AVX-512 layout:
-    the 8 points padded to a 16-lane chunk), forced with -DCW=16 where the CPU
-    has no AVX-512 (as AVX2 code), in its own process: its maps equal the
-    float64 twin (reference.lattice_maps(points=8, rows=4, quad=True)) within
-    float32 rounding, on a direct model (the OpenCV fisheye) and a Newton one
-    (the bench lens, with the steps refine='auto' takes), and its uint8 outputs are within 1 LSB of the
+    8 points padded to a 16-lane chunk, or 16 points in one), forced with -DCW=16
+    where the CPU has no AVX-512 (as AVX2 code), in its own process: its maps equal
+    the float64 twin (reference.lattice_maps(points=8 or 16, rows=4, quad=True))
+    within float32 rounding, on a direct model (the OpenCV fisheye, 8 points) and a
+    Newton one (the bench lens, 8 and 16 points, with the steps refine='auto'
+    takes), and its uint8 outputs are within 1 LSB of the
     float64 bilinear at the twin's positions.  Skips where the runtime cannot
     run 16-lane coordinates there (a crash of that process)."""
     import json

@@ -320,10 +320,11 @@ def test_direct_lattice_for_a_mild_opencv_model(device):
     ox, oy = m.maps(size)
     ref = to_dtype(remap_bilinear(img, ox, oy, u.border, u.border_value), np.uint8)
     assert np.abs(u(img).astype(int) - ref.astype(int)).max() <= 1
-    # the suite's 180-degree OpenCV fisheye at 512x384 misses the tolerance on
-    # every lattice, the dense one on every row too (2.7e-3 px in float64): per pixel
+    # the suite's 180-degree OpenCV fisheye at 384x288 misses the tolerance on
+    # every lattice, the dense one on every row too: per pixel (at 512x384 the
+    # 16-point quadratic lattice is within it, 2.3e-3 px)
     from unbend.workflows.bench_lenses import suite_calibration
-    big = (512, 384)
+    big = (384, 288)
     cal = suite_calibration("opencv-fisheye", big)
     strong = Undistorter(cal, channels=1, dtype=np.uint8, device=device)
     assert "lattice_full" not in strong.features

@@ -230,8 +230,8 @@ def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int 
     where ``vt < R``, none where ``vb - vt < R``); then the interpolation
     along the row adds ``-t (1 - t) / 2 S_a``, ``S_a = (D_a + D_a+1) / 2``,
     ``D_k = f_k-1 - 2 f_k + f_k+1`` the second differences of the blended
-    row's points (``D_0 = D_1``, ``D_last = D_last-1``), ``a`` the segment
-    under the centre of the pixel's 8 (``j // 8 * 8 + 3.5``).
+    row's points (``D_0 = D_1``, ``D_last = D_last-1``), ``a`` the pixel's own
+    segment.
     Returns float64 ``(map_x, map_y)`` of shape ``(H, W)`` (``W >= pixels``);
     with ``out_rows`` (output row indices) only those rows, shape
     ``(len(out_rows), W)``, the same values as those rows of the whole maps
@@ -300,8 +300,7 @@ def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int 
             return 0.5 * (d[..., :-1] + d[..., 1:])
         sx, sy = segment_curvature(lx), segment_curvature(ly)
         c = -t * (1.0 - t) / 2.0
-        centre = (j // 8 * 8 + 3.5) * (points - 1) / (pixels - 1)
-        sa = np.minimum(np.floor(centre).astype(int), points - 2)
+        sa = a          # each pixel's own segment
     mx = np.empty((n, w))
     my = np.empty((n, w))
     for i, ub in enumerate(starts):     # later items overwrite the overlap, as in the kernel

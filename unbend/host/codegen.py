@@ -232,8 +232,10 @@ def lattice_tables(pixels: int = 64, points=LATTICE_POINTS) -> str:
     long-standing values, kept so the kernel's output does not change);
     ``LAT_C<g>``: ``-t (1 - t) / 2``, the weight of the second differences in
     the quadratic lattice (``-DLATTICE_QUAD``), and ``LAT_S<g>`` the segment
-    whose second differences it takes for each pixel: the one under the centre
-    of the pixel's 8 (``j // 8 * 8 + 3.5``), one for all 8.
+    whose second differences it takes for each pixel: the pixel's own, ``a``
+    (measured on a 122-degree lens framed to fit, 640x480, 8 points: 0.0257 px
+    max over the frame, where the segment under the centre of the pixel's 8,
+    one for all 8, gave 0.0385).
     Both layouts are emitted, CW 16 and CW 8, selected by ``#if CW == 16``;
     ``points`` (one count or several) gives the densities, selected by
     ``-DLATTICE_POINTS`` (default: the first).
@@ -270,9 +272,7 @@ def lattice_tables(pixels: int = 64, points=LATTICE_POINTS) -> str:
                     a_s.append(a)
                     t_s.append(float_literal(float("%.8g" % float(q - a)), "lattice weight"))
                     c_s.append(float_literal(float(-(q - a) * (1 - (q - a)) / 2), "lattice weight"))
-                    # the quadratic lattice's segment: the one under the centre of the 8 pixels
-                    centre = Fraction(2 * (j // 8) * 8 + 7, 2)
-                    s_s.append(min(int(centre * (pts - 1) / (pixels - 1)), pts - 2))
+                    s_s.append(a)       # the quadratic lattice's segment: the pixel's own
                 lo = max(0, min(min(a_s) // cw, chunks - 2))    # the pair (lo, lo + 1)
                 hi = min(lo + 1, chunks - 1)
                 if not (min(a_s) >= lo * cw and max(a_s) + 1 < (hi + 1) * cw):

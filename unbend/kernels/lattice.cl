@@ -22,31 +22,35 @@
 #define LAT_AT(L, g, I) LAT_PICK(L, LAT_LO##g, LAT_HI##g, I##g)
 #define LAT_LERP(L, g) (LAT_AT(L, g, LAT_A) + LAT_T##g * (LAT_AT(L, g, LAT_B) - LAT_AT(L, g, LAT_A)))
 
-/* -DLATTICE_QUAD (with -DLATTICE_FULL, -DLATTICE_ROWS > 1 and 8 points,
- * -DLATTICE_POINTS=8): the quadratic lattice.  The linear interpolation
- * between points a and a + 1 is off by about -t (1 - t) / 2 h^2 f'' (h the
- * spacing, t the pixel's weight); the row's second differences D_k = f(k-1)
- * - 2 f(k) + f(k+1) estimate h^2 f'' (D_0 = D_1 and D_7 = D_6 at the ends),
- * and S_a = (D_a + D_a+1) / 2 of the segment under the centre of the pixel's
- * 8 (LAT_S, one pick for all 8) times LAT_C = -t (1 - t) / 2
+/* -DLATTICE_QUAD (with -DLATTICE_FULL, -DLATTICE_ROWS > 1 and 8 or 16
+ * points, -DLATTICE_POINTS=8 or the default 16): the quadratic lattice.  The
+ * linear interpolation between points a and a + 1 is off by about
+ * -t (1 - t) / 2 h^2 f'' (h the spacing, t the pixel's weight); the row's
+ * second differences D_k = f(k-1) - 2 f(k) + f(k+1) estimate h^2 f''
+ * (D_0 = D_1 and D_last = D_last-1 at the ends), and S_a = (D_a + D_a+1) / 2
+ * of the pixel's own segment a (LAT_S) times LAT_C = -t (1 - t) / 2
  * (codegen.lattice_tables) is added.  Across rows the same (LATTICE_2D
  * below).  With 8 points the row's lattice is one vector per coordinate
- * (8-lane coordinates; with 16 lanes, lanes 8-15 repeat point 7), so the
- * picks are single permutes and the lattice holds in registers.  On the
- * suite's 180-degree OpenCV fisheye at 1280x960 the kernel's positions
- * err by 1.7e-3 px (16 linear points on every 4th row: 6.5e-3 px; 32 on
- * every 2nd row, four times the model evaluations: 1.6e-3 px).
- * LAT_QUAD_ROW(L) declares the S chunk L##q0 of the row's lattice chunk
- * L##0; LAT_VAL(L, g) is group g's value.  NumPy twin:
- * reference.lattice_maps(points=8, quad=True). */
+ * (8-lane coordinates; with 16 lanes, lanes 8-15 repeat point 7); with 16,
+ * two 8-lane chunks or one 16-lane one.  The picks are single permutes and
+ * the lattice holds in registers.  Worst case of the kernel's positions
+ * over the frame: the suite's 180-degree OpenCV fisheye at 1280x960,
+ * 1.1e-3 px with 8 points and 9.7e-4 with 16 (16 linear points on every 4th
+ * row: 6.5e-3 px); a 122-degree division-model lens framed to fit at
+ * 640x480 with one Newton step, 0.026 px with 8 and 4.1e-3 with 16 (32
+ * linear points on every row, the layout that lens took before, twice the
+ * model evaluations: 9.7e-3 px).
+ * LAT_QUAD_ROW(L) declares the S chunks L##q<n> of the row's lattice chunks
+ * L##<n>; LAT_VAL(L, g) is group g's value.  NumPy twin:
+ * reference.lattice_maps(points=8 or 16, quad=True). */
 #ifdef LATTICE_QUAD
-#if LATTICE_POINTS != 8
-#error "LATTICE_QUAD: with -DLATTICE_POINTS=8 only"
+#if LATTICE_POINTS != 8 && LATTICE_POINTS != 16
+#error "LATTICE_QUAD: with -DLATTICE_POINTS=8 or 16 only"
 #endif
 #if !defined(LATTICE_ROWS) || LATTICE_ROWS < 2
 #error "LATTICE_QUAD: with -DLATTICE_ROWS=R, R > 1, only"
 #endif
-#if CW == 8
+#if LATTICE_POINTS == 8 && CW == 8
 #define LAT_QUAD_ROW(L)                                                                    \
     cf L##q0;                                                                              \
     {                                                                                      \
@@ -56,7 +60,7 @@
         L##q0 = 0.5f * (__builtin_shufflevector(d, d, 1, 1, 2, 3, 4, 5, 6, 6) +            \
                         __builtin_shufflevector(d, d, 1, 2, 3, 4, 5, 6, 6, 6));            \
     }
-#else
+#elif LATTICE_POINTS == 8
 #define LAT_QUAD_ROW(L)                                                                    \
     cf L##q0;                                                                              \
     {                                                                                      \
@@ -69,6 +73,37 @@
                                                 6, 6, 6, 6, 6, 6, 6, 6) +                  \
                         __builtin_shufflevector(d, d, 1, 2, 3, 4, 5, 6, 6, 6,              \
                                                 6, 6, 6, 6, 6, 6, 6, 6));                  \
+    }
+#elif CW == 8
+/* 16 points in two chunks of 8 (points 0-7, 8-15): the same differences, the
+ * neighbours taken across the chunks */
+#define LAT_QUAD_ROW(L)                                                                    \
+    cf L##q0, L##q1;                                                                       \
+    {                                                                                      \
+        const cf p0 = __builtin_shufflevector(L##0, L##0, 0, 0, 1, 2, 3, 4, 5, 6);         \
+        const cf p1 = __builtin_shufflevector(L##0, L##1, 7, 8, 9, 10, 11, 12, 13, 14);    \
+        const cf n0 = __builtin_shufflevector(L##0, L##1, 1, 2, 3, 4, 5, 6, 7, 8);         \
+        const cf n1 = __builtin_shufflevector(L##1, L##1, 1, 2, 3, 4, 5, 6, 7, 7);         \
+        const cf d0 = (p0 + n0) - 2.0f * L##0, d1 = (p1 + n1) - 2.0f * L##1;               \
+        const cf e0 = __builtin_shufflevector(d0, d0, 1, 1, 2, 3, 4, 5, 6, 7);             \
+        const cf e1 = __builtin_shufflevector(d1, d1, 0, 1, 2, 3, 4, 5, 6, 6);             \
+        L##q0 = 0.5f * (e0 + __builtin_shufflevector(e0, e1, 1, 2, 3, 4, 5, 6, 7, 8));     \
+        L##q1 = 0.5f * (e1 + __builtin_shufflevector(e1, e1, 1, 2, 3, 4, 5, 6, 7, 7));     \
+    }
+#else
+/* 16 points, one chunk of 16 */
+#define LAT_QUAD_ROW(L)                                                                    \
+    cf L##q0;                                                                              \
+    {                                                                                      \
+        const cf p = __builtin_shufflevector(L##0, L##0, 0, 0, 1, 2, 3, 4, 5, 6,           \
+                                             7, 8, 9, 10, 11, 12, 13, 14);                 \
+        const cf n = __builtin_shufflevector(L##0, L##0, 1, 2, 3, 4, 5, 6, 7, 8,           \
+                                             9, 10, 11, 12, 13, 14, 15, 15);               \
+        const cf d = (p + n) - 2.0f * L##0;                                                \
+        const cf e = __builtin_shufflevector(d, d, 1, 1, 2, 3, 4, 5, 6, 7,                 \
+                                             8, 9, 10, 11, 12, 13, 14, 14);                \
+        L##q0 = 0.5f * (e + __builtin_shufflevector(e, e, 1, 2, 3, 4, 5, 6, 7, 8,          \
+                                                    9, 10, 11, 12, 13, 14, 15, 15));       \
     }
 #endif
 #define LAT_QUAD_DECL LAT_QUAD_ROW(lx) LAT_QUAD_ROW(ly)

@@ -1017,6 +1017,37 @@ def test_prefetch_changes_no_byte(device, monkeypatch, channels):
     assert np.array_equal(fast(img), plain(img))
 
 
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
+    """x86 AVX2, uint8 and uint16 grey: the taps of interior groups the row
+    windows miss, gathered (x86/rows.cl x86_gather_taps_c1, vpgatherdd), give
+    the bytes of the per-lane loads (-DNO_GATHER), on the wide lens framed to
+    fit, where many groups' rows slant across their 8 lanes (checked here on
+    the engine's own maps: more than a tenth of the interior groups miss the
+    windows), and on full-range noise."""
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    size = (1024, 192)
+    cal = suite_calibration("wide", size)
+    fast = Undistorter(cal, channels=1, dtype=dtype, framing="fit", device=device)
+    require_feature(fast, "gather")
+    mx, my = fast.maps()
+    fx = np.floor(mx).reshape(size[1], -1, 8)
+    fy = np.floor(my).reshape(size[1], -1, 8)
+    interior = ((fx >= 0) & (fx < size[0] - 1) & (fy >= 0) & (fy < size[1] - 1)).all(-1)
+    wo = fx - fx[..., :1]
+    wdy = fy - np.minimum(fy[..., :1], fy[..., 7:])
+    window = ((wo >= 0) & (wo <= 14) & (wdy <= 1)).all(-1)
+    assert (interior & ~window).sum() > 0.1 * interior.sum()
+    plain = _built_with(monkeypatch, "-DNO_GATHER=1", cal, channels=1, dtype=dtype,
+                        framing="fit", device=device)
+    assert plain._extra_options == fast._extra_options and plain.refine == fast.refine
+    assert set(fast.features) - set(plain.features) == {"gather"}
+    img = np.random.default_rng(23).integers(0, np.iinfo(dtype).max, (size[1], size[0]),
+                                             endpoint=True, dtype=dtype)
+    assert np.array_equal(fast(img), plain(img))
+
+
 def _built_with(monkeypatch, option, *args, **kwargs):
     """An Undistorter whose programs are built with the extra ``option``."""
     real = engine_mod.get_program

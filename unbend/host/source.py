@@ -83,6 +83,8 @@ FEATURES = {
                                   "error is within tolerance)"),
     "prefetch": (65536, "NO_PREFETCH", "x86 bilinear sampler: each interior group prefetches the "
                                        "source line PREFETCH_ROWS rows below its taps"),
+    "gather": (131072, "NO_GATHER", "x86 AVX2 bilinear, uint8 and uint16 grey: the taps of interior "
+                                    "groups the row windows miss by vpgatherdd"),
 }
 
 

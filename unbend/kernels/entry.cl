@@ -317,6 +317,12 @@ __kernel void maps(__global float *restrict map_x, __global float *restrict map_
 #define FEATURE_PREFETCH 0
 #endif
 
+#ifdef X86_GATHER_TAPS
+#define FEATURE_GATHER 131072
+#else
+#define FEATURE_GATHER 0
+#endif
+
 __kernel void features(__global int *out)
 {
     out[0] = FEATURE_ROW_WINDOWS | FEATURE_WIDE_SAMPLER | FEATURE_WIDE_COORDS | FEATURE_FAST_RECIP |
@@ -324,5 +330,5 @@ __kernel void features(__global int *out)
              FEATURE_GAIN_LATTICE | FEATURE_FLOOR_PS |
              FEATURE_INTERIOR_ROUND | FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS |
              FEATURE_LATTICE_DENSE | FEATURE_GROUP_PAIRS | FEATURE_LATTICE_QUAD |
-             FEATURE_PREFETCH;
+             FEATURE_PREFETCH | FEATURE_GATHER;
 }

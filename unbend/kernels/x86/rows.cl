@@ -222,9 +222,45 @@ INLINE void x86_short_taps_c1(__global const pix_t *restrict src, const int W, c
 }
 #define X86_SHORT_WINDOW 1
 #endif
+#if defined(X86_GATHER) && defined(X86_WINDOW_TAPS_C1)
+/* The taps of 8 interior one-channel lanes the row windows miss (framed to fit,
+ * a wide lens's rows slant across the 8 lanes, or the source is magnified): AVX2
+ * gathers instead of one load per lane and tap.  uint8: one 32-bit word per lane
+ * and row from the pair's first byte (taps a, b its low two bytes), where every
+ * lane's bottom word lies inside the frame (it reads two bytes past the pair;
+ * else 0: the per-lane loads); uint16: one 32-bit word per lane and row, the pair
+ * exactly.  The same values as the per-lane loads.  (The gathers take plain
+ * pointers: on the CPU device every address space is the process's memory.)
+ * Measured on Zen 3 (kernel, same process, framed to fit: a 122-degree lens, two
+ * 180-degree fisheyes, Kannala-Brandt): uint8 and uint16 grey 1.04-1.06x; float32
+ * grey, one gather per tap or one 64-bit word per lane and row, 0.88-0.99x, so it
+ * keeps the per-lane loads.  -DNO_GATHER: the per-lane loads. */
+INLINE int x86_gather_taps_c1(__global const pix_t *restrict src, const int W, const int H,
+                              const vi cx, const vi y0,
+                              vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
+{
+    const vi I0 = y0 * W + cx, I1 = I0 + W;
+    const int *p = (const int *)(size_t)src;
+#if DTYPE == 0
+    if (!ALL_LANES(I1 <= W * H - 4))
+        return 0;
+    const vi P0 = __builtin_ia32_gatherd_d256((vi)(0), p, I0, (vi)(-1), 1);
+    const vi P1 = __builtin_ia32_gatherd_d256((vi)(0), p, I1, (vi)(-1), 1);
+    *A0_0 = TO_F(P0 & 0xFF); *B0_0 = TO_F((P0 >> 8) & 0xFF);
+    *A1_0 = TO_F(P1 & 0xFF); *B1_0 = TO_F((P1 >> 8) & 0xFF);
+#else
+    const vi P0 = __builtin_ia32_gatherd_d256((vi)(0), p, I0, (vi)(-1), 2);
+    const vi P1 = __builtin_ia32_gatherd_d256((vi)(0), p, I1, (vi)(-1), 2);
+    *A0_0 = TO_F(P0 & 0xFFFF); *B0_0 = TO_F(as_int8(as_uint8(P0) >> 16));
+    *A1_0 = TO_F(P1 & 0xFFFF); *B1_0 = TO_F(as_int8(as_uint8(P1) >> 16));
+#endif
+    return 1;
+}
+#define X86_GATHER_TAPS 1
+#endif
 #ifdef X86_WINDOW_TAPS_C1
 /* one-channel interior lanes: the row window's test, then its taps (0: the
- * per-lane loads) */
+ * gathers where they apply, else the per-lane loads) */
 INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const int H,
                        const int interior, const vi cx, const vi y0,
                        vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
@@ -237,8 +273,13 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
         return 1;
     }
 #endif
-    if (!ROW_WINDOW_FITS_K(, 14u, 16))
+    if (!ROW_WINDOW_FITS_K(, 14u, 16)) {
+#ifdef X86_GATHER_TAPS
+        return interior && x86_gather_taps_c1(src, W, H, cx, y0, A0_0, B0_0, A1_0, B1_0);
+#else
         return 0;
+#endif
+    }
     x86_window_taps_c1(src, W, wxlo, wylo, wdy, wo, A0_0, B0_0, A1_0, B1_0);
     return 1;
 }

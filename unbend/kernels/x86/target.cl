@@ -8,8 +8,9 @@
  *                            the row windows of the 8-lane sampler (x86/rows.cl)
  *   WIDE_SAMPLER             the 16-lane sampler (x86/sample16.cl)
  * (both for the bilinear sampler, INTERP 0, only)
+ *   X86_GATHER               the gathers of uint8 / uint16 grey taps (x86/rows.cl)
  * Tested switches (tests/test_engine.py builds each): -DNO_WIDE_COORDS,
- * -DNO_ROW_WINDOWS, -DNO_WIDE_SAMPLER.
+ * -DNO_ROW_WINDOWS, -DNO_WIDE_SAMPLER, -DNO_GATHER.
  */
 
 /* CW 16 on AVX-512 CPUs: 16 source positions as one float16 (one zmm
@@ -96,6 +97,16 @@
 #if __has_builtin(__builtin_ia32_permvarsf256)
 #define ROW_VPERM2 1
 #endif
+#endif
+#endif
+
+/* the gathers (x86/rows.cl): AVX2 vpgatherdd for the taps of interior uint8 and
+ * uint16 grey lanes the row windows miss */
+#if INTERP == 0 && VW == 8 && CHANNELS == 1 && DTYPE != 2 && defined(__AVX2__) && \
+    defined(__has_builtin) && defined(__ENDIAN_LITTLE__) && !defined(NO_ROW_WINDOWS) && \
+    !defined(NO_GATHER)
+#if __has_builtin(__builtin_ia32_gatherd_d256)
+#define X86_GATHER 1
 #endif
 #endif
 

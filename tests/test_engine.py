@@ -1197,7 +1197,7 @@ def _twin_positions(u: Undistorter, refine: int, rows: int = 1, points: int = 16
 # every layout on the bench lens; on the two-step gain lens and the fisheye, the layouts
 # refine="auto" takes first (each case is a cold kernel build, a few seconds on CI)
 _LAYOUTS = [(1, 1, 16, False), (4, 1, 16, False), (4, 3, 16, False), (1, 1, 32, False),
-            (2, 8, 32, False), (4, 3, 8, True), (4, 3, 16, True)]
+            (2, 8, 32, False), (4, 3, 8, True), (4, 3, 16, True), (2, 8, 16, True)]
 _USUAL = [(4, 3, 16, False), (2, 8, 32, False), (4, 3, 8, True), (4, 3, 16, True)]
 
 
@@ -1312,9 +1312,10 @@ def test_auto_searches_the_steps_for_each_lattice_candidate(device, monkeypatch)
     u = Undistorter(bench_calibration((256, 64)), device=device)
     if u.pixels_per_item != 64:
         pytest.skip("the lattice layout is for CPU devices")
-    first, quad, quad16, row, dense2d, dense = (tuple(c) for c in engine_mod.LATTICE_CANDIDATES)
+    first, quad, quad16, quad16r2, row, dense2d, dense = (
+        tuple(c) for c in engine_mod.LATTICE_CANDIDATES)
     twin = {first: [9, 3, 0.3, 0.035, 0.035], quad: [9, 3, 0.3, 0.019, 0.0185],
-            quad16: [9, 3, 0.3, 0.021, 0.021],
+            quad16: [9, 3, 0.3, 0.021, 0.021], quad16r2: [9, 3, 0.3, 0.021, 0.021],
             row: [9, 3, 0.3, 0.025, 0.025], dense2d: [9, 3, 0.3, 0.031, 0.0057],
             dense: [9, 3, 0.3, 0.031, 0.0057]}
     kernel = {quad: {3: 0.02, 4: 0.019}, dense2d: {4: 0.0083}}
@@ -1333,7 +1334,7 @@ def test_auto_searches_the_steps_for_each_lattice_candidate(device, monkeypatch)
     r, err = u._auto_refine()
     assert (r, err["max_px"], u._extra_options) == (4, 0.0083, list(dense2d))
     # the quadratic lattice: 3 steps built and missed, 4 not (0.0185 > 0.9 * 0.02); the
-    # 2-D, 16-point quadratic and row lattices: nothing built
+    # 2-D, 16-point quadratic (every 4th and every 2nd row) and row lattices: nothing built
     assert measured == [(quad, 3), (dense2d, 4)]
     # a twin within the tolerance is always built, even no better than 0.9x the last
     # measured error (0.0098 > 0.9 * 0.0105)

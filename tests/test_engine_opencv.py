@@ -320,11 +320,12 @@ def test_direct_lattice_for_a_mild_opencv_model(device):
     ox, oy = m.maps(size)
     ref = to_dtype(remap_bilinear(img, ox, oy, u.border, u.border_value), np.uint8)
     assert np.abs(u(img).astype(int) - ref.astype(int)).max() <= 1
-    # the suite's 180-degree OpenCV fisheye at 384x288 misses the tolerance on
+    # the suite's 180-degree OpenCV fisheye at 256x192 misses the tolerance on
     # every lattice, the dense one on every row too: per pixel (at 512x384 the
-    # 16-point quadratic lattice is within it, 2.3e-3 px)
+    # 16-point quadratic lattice is within it, 2.3e-3 px; at 384x288 the same on
+    # every 2nd row, 1.2e-3 px)
     from unbend.workflows.bench_lenses import suite_calibration
-    big = (384, 288)
+    big = (256, 192)
     cal = suite_calibration("opencv-fisheye", big)
     strong = Undistorter(cal, channels=1, dtype=np.uint8, device=device)
     assert "lattice_full" not in strong.features

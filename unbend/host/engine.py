@@ -107,11 +107,19 @@ QUAD_LATTICE_2D_OPTIONS = FULL_LATTICE_2D_OPTIONS + ("-DLATTICE_POINTS=8", "-DLA
 #: 9.7e-3 px (32 on every row, which it took before: the kernel 1.09-1.17x faster
 #: with this one, the five formats)
 QUAD16_LATTICE_2D_OPTIONS = FULL_LATTICE_2D_OPTIONS + ("-DLATTICE_QUAD=1",)
+#: ... then on every 2nd row (2 B blocks of 2 rows).  Measured on the wide lens with the
+#: zero-order gain (its angle wraps across rows) framed to fit at 640x480, 2 steps: 0.0127 px
+#: on every 4th row, 9.2e-3 px on every 2nd (RMS 1.5e-4 px), where 32 linear points on every
+#: 2nd row, which it took before, gave 9.2e-3 px (RMS 3.1e-3); kernel 1.16-1.21x
+QUAD16_LATTICE_ROWS2_OPTIONS = FULL_LATTICE_OPTIONS + (
+    "-DLATTICE_QUAD=1", "-DLATTICE_ROWS=2", f"-DLATTICE_BLOCKS={2 * LATTICE_BLOCKS}")
 #: the lattice layouts refine="auto" tries, cheapest first (model evaluations per
 #: pixel: 16 (B + 1) / (64 4 B); 8 (B + 3) / (64 4 B) and the corrections; 16 (B + 3) /
-#: (64 4 B) and the corrections; 1/4; 32 (2 B + 1) / (64 4 B); 1/2)
+#: (64 4 B) and the corrections; 16 (2 B + 3) / (64 4 B) and the corrections; 1/4;
+#: 32 (2 B + 1) / (64 4 B); 1/2)
 LATTICE_CANDIDATES = (FULL_LATTICE_2D_OPTIONS, QUAD_LATTICE_2D_OPTIONS, QUAD16_LATTICE_2D_OPTIONS,
-                      FULL_LATTICE_OPTIONS, DENSE_LATTICE_2D_OPTIONS, DENSE_LATTICE_OPTIONS)
+                      QUAD16_LATTICE_ROWS2_OPTIONS, FULL_LATTICE_OPTIONS, DENSE_LATTICE_2D_OPTIONS,
+                      DENSE_LATTICE_OPTIONS)
 #: the same for OpenCV calibrations, with a tolerance that keeps uint8 outputs within
 #: 1 LSB of the float64 bilinear at OpenCV's own map: a position error e moves a
 #: bilinear uint8 sample by at most 255 (|ex| + |ey|) <= 255 sqrt(2) e, under 0.9 LSB
@@ -509,8 +517,8 @@ class Undistorter:
         a multiple of 64, ``"auto"`` first tries the whole source position on
         a lattice (16 points per 64 pixels, on every 4th row and blended
         between rows; then 8 points on every 4th row with second differences
-        along and across rows correcting the interpolation, then 16 such; then 16
-        on every row; then
+        along and across rows correcting the interpolation, then 16 such, then those
+        on every 2nd row; then 16 on every row; then
         32 points, on every 2nd row, then on every row: LATTICE_CANDIDATES,
         ``kernels/lattice.cl``), with the same test: the first that stays
         within 0.01 px is kept (the ``lattice_rows`` / ``lattice_full`` /

@@ -231,8 +231,9 @@ INLINE void x86_short_taps_c1(__global const pix_t *restrict src, const int W, c
  * else 0: the per-lane loads); uint16: one 32-bit word per lane and row, the pair
  * exactly.  The same values as the per-lane loads.  (The gathers take plain
  * pointers: on the CPU device every address space is the process's memory.)
- * Measured on Zen 3 (kernel, same process, framed to fit: a 122-degree lens, two
- * 180-degree fisheyes, Kannala-Brandt): uint8 and uint16 grey 1.04-1.06x; float32
+ * Measured on Zen 3 (kernel, same process, framed to fit: a 122-degree lens, a
+ * 190-degree fisheye, the suite's Kannala-Brandt and wide lenses): uint8 and uint16
+ * grey 1.03-1.06x; float32
  * grey, one gather per tap or one 64-bit word per lane and row, 0.88-0.99x, so it
  * keeps the per-lane loads.  -DNO_GATHER: the per-lane loads. */
 INLINE int x86_gather_taps_c1(__global const pix_t *restrict src, const int W, const int H,

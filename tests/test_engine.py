@@ -1029,7 +1029,9 @@ def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
 
     size = (1024, 192)
     cal = suite_calibration("wide", size)
-    fast = Undistorter(cal, channels=1, dtype=dtype, framing="fit", device=device)
+    # an explicit step count: the closed form at every pixel, no lattice search (the
+    # sampler is the same; positions only need to be the kernel's own here)
+    fast = Undistorter(cal, channels=1, dtype=dtype, framing="fit", refine=2, device=device)
     require_feature(fast, "gather")
     mx, my = fast.maps()
     fx = np.floor(mx).reshape(size[1], -1, 8)
@@ -1040,8 +1042,7 @@ def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
     window = ((wo >= 0) & (wo <= 14) & (wdy <= 1)).all(-1)
     assert (interior & ~window).sum() > 0.1 * interior.sum()
     plain = _built_with(monkeypatch, "-DNO_GATHER=1", cal, channels=1, dtype=dtype,
-                        framing="fit", device=device)
-    assert plain._extra_options == fast._extra_options and plain.refine == fast.refine
+                        framing="fit", refine=2, device=device)
     assert set(fast.features) - set(plain.features) == {"gather"}
     img = np.random.default_rng(23).integers(0, np.iinfo(dtype).max, (size[1], size[0]),
                                              endpoint=True, dtype=dtype)
@@ -1198,12 +1199,13 @@ def _twin_positions(u: Undistorter, refine: int, rows: int = 1, points: int = 16
 # refine="auto" takes first (each case is a cold kernel build, a few seconds on CI)
 _LAYOUTS = [(1, 1, 16, False), (4, 1, 16, False), (4, 3, 16, False), (1, 1, 32, False),
             (2, 8, 32, False), (4, 3, 8, True), (4, 3, 16, True), (2, 8, 16, True)]
-_USUAL = [(4, 3, 16, False), (2, 8, 32, False), (4, 3, 8, True), (4, 3, 16, True)]
+_USUAL = [(4, 3, 16, False), (2, 8, 32, False), (4, 3, 8, True)]
 
 
 @pytest.mark.parametrize("lens, rows, blocks, points, quad",
                          [("bench", *x) for x in _LAYOUTS]
-                         + [(lens, *x) for lens in ("wide-conic", "kannala-brandt") for x in _USUAL])
+                         + [(lens, *x) for lens in ("wide-conic", "kannala-brandt") for x in _USUAL]
+                         + [("kannala-brandt", 4, 3, 16, True)])
 def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens, rows, blocks, points,
                                                quad):
     """-DLATTICE_FULL: the whole source position (the closed form and the

@@ -50,30 +50,30 @@
 #if !defined(LATTICE_ROWS) || LATTICE_ROWS < 2
 #error "LATTICE_QUAD: with -DLATTICE_ROWS=R, R > 1, only"
 #endif
+/* one chunk of CW lanes (8 points with 8 or 16 lanes, 16 points with 16):
+ * LAT_QUAD_ONE(L, P, N, A, B), P and N the previous and next point of each
+ * lane, A and B the two second differences S averages (the index lists below) */
+#define LAT_QUAD_ONE(L, P, N, A, B)                                                        \
+    cf L##q0;                                                                              \
+    {                                                                                      \
+        const cf p = __builtin_shufflevector(L##0, L##0, P);                               \
+        const cf n = __builtin_shufflevector(L##0, L##0, N);                               \
+        const cf d = (p + n) - 2.0f * L##0;                                                \
+        L##q0 = 0.5f * (__builtin_shufflevector(d, d, A) + __builtin_shufflevector(d, d, B)); \
+    }
 #if LATTICE_POINTS == 8 && CW == 8
-#define LAT_QUAD_ROW(L)                                                                    \
-    cf L##q0;                                                                              \
-    {                                                                                      \
-        const cf p = __builtin_shufflevector(L##0, L##0, 0, 0, 1, 2, 3, 4, 5, 6);          \
-        const cf n = __builtin_shufflevector(L##0, L##0, 1, 2, 3, 4, 5, 6, 7, 7);          \
-        const cf d = (p + n) - 2.0f * L##0;                                                \
-        L##q0 = 0.5f * (__builtin_shufflevector(d, d, 1, 1, 2, 3, 4, 5, 6, 6) +            \
-                        __builtin_shufflevector(d, d, 1, 2, 3, 4, 5, 6, 6, 6));            \
-    }
+#define LAT_QP 0, 0, 1, 2, 3, 4, 5, 6
+#define LAT_QN 1, 2, 3, 4, 5, 6, 7, 7
+#define LAT_QA 1, 1, 2, 3, 4, 5, 6, 6
+#define LAT_QB 1, 2, 3, 4, 5, 6, 6, 6
+#define LAT_QUAD_ROW(L) LAT_QUAD_ONE(L, LAT_QP, LAT_QN, LAT_QA, LAT_QB)
 #elif LATTICE_POINTS == 8
-#define LAT_QUAD_ROW(L)                                                                    \
-    cf L##q0;                                                                              \
-    {                                                                                      \
-        const cf p = __builtin_shufflevector(L##0, L##0, 0, 0, 1, 2, 3, 4, 5, 6,           \
-                                             7, 7, 7, 7, 7, 7, 7, 7);                      \
-        const cf n = __builtin_shufflevector(L##0, L##0, 1, 2, 3, 4, 5, 6, 7, 7,           \
-                                             7, 7, 7, 7, 7, 7, 7, 7);                      \
-        const cf d = (p + n) - 2.0f * L##0;                                                \
-        L##q0 = 0.5f * (__builtin_shufflevector(d, d, 1, 1, 2, 3, 4, 5, 6, 6,              \
-                                                6, 6, 6, 6, 6, 6, 6, 6) +                  \
-                        __builtin_shufflevector(d, d, 1, 2, 3, 4, 5, 6, 6, 6,              \
-                                                6, 6, 6, 6, 6, 6, 6, 6));                  \
-    }
+/* 16 lanes: lanes 8-15 repeat point 7 */
+#define LAT_QP 0, 0, 1, 2, 3, 4, 5, 6, 7, 7, 7, 7, 7, 7, 7, 7
+#define LAT_QN 1, 2, 3, 4, 5, 6, 7, 7, 7, 7, 7, 7, 7, 7, 7, 7
+#define LAT_QA 1, 1, 2, 3, 4, 5, 6, 6, 6, 6, 6, 6, 6, 6, 6, 6
+#define LAT_QB 1, 2, 3, 4, 5, 6, 6, 6, 6, 6, 6, 6, 6, 6, 6, 6
+#define LAT_QUAD_ROW(L) LAT_QUAD_ONE(L, LAT_QP, LAT_QN, LAT_QA, LAT_QB)
 #elif CW == 8
 /* 16 points in two chunks of 8 (points 0-7, 8-15): the same differences, the
  * neighbours taken across the chunks */
@@ -92,19 +92,11 @@
     }
 #else
 /* 16 points, one chunk of 16 */
-#define LAT_QUAD_ROW(L)                                                                    \
-    cf L##q0;                                                                              \
-    {                                                                                      \
-        const cf p = __builtin_shufflevector(L##0, L##0, 0, 0, 1, 2, 3, 4, 5, 6,           \
-                                             7, 8, 9, 10, 11, 12, 13, 14);                 \
-        const cf n = __builtin_shufflevector(L##0, L##0, 1, 2, 3, 4, 5, 6, 7, 8,           \
-                                             9, 10, 11, 12, 13, 14, 15, 15);               \
-        const cf d = (p + n) - 2.0f * L##0;                                                \
-        const cf e = __builtin_shufflevector(d, d, 1, 1, 2, 3, 4, 5, 6, 7,                 \
-                                             8, 9, 10, 11, 12, 13, 14, 14);                \
-        L##q0 = 0.5f * (e + __builtin_shufflevector(e, e, 1, 2, 3, 4, 5, 6, 7, 8,          \
-                                                    9, 10, 11, 12, 13, 14, 15, 15));       \
-    }
+#define LAT_QP 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14
+#define LAT_QN 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 15
+#define LAT_QA 1, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 14
+#define LAT_QB 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 14, 14
+#define LAT_QUAD_ROW(L) LAT_QUAD_ONE(L, LAT_QP, LAT_QN, LAT_QA, LAT_QB)
 #endif
 #define LAT_QUAD_DECL LAT_QUAD_ROW(lx) LAT_QUAD_ROW(ly)
 #define LAT_VAL(L, g) (LAT_LERP(L, g) + LAT_C##g * LAT_AT(L##q, g, LAT_S))

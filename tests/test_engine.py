@@ -970,6 +970,64 @@ def test_group_pairs_match_one_group_at_a_time(device, monkeypatch, channels, dt
                  channels, dtype, 17)
 
 
+def test_window_share_counts_the_groups_a_row_window_takes():
+    """engine.window_share: of the interior 8-pixel groups (every 4th row), those
+    whose lanes' pair columns lie within 14 px of the first lane's and whose top
+    rows lie at most one below the lower of lanes 0 and 7 (x86/rows.cl
+    ROW_WINDOW); groups with a tap outside the frame or a NaN are not counted."""
+    h, w = 40, 64
+    x, y = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    assert engine_mod.window_share(x, y) == 1.0
+    # the source sampled at a scale of 2.5 about the centre: 8 lanes span 17.5 px
+    assert engine_mod.window_share((x - 32) * 2.5 + 32, y) == 0.0
+    # rows slanting by 0.5 px per pixel: 8 lanes span 3.5 rows
+    assert engine_mod.window_share(x, 0.9 * y + 0.5 * (x % 8)) == 0.0
+    # half the groups of each row outside the frame, and a NaN in the others: none counted
+    mx = x.copy()
+    mx[:, :32] = -5.0
+    assert engine_mod.window_share(mx, y) == 1.0
+    mx[:, 33] = np.nan                       # group 4 of each row: not counted
+    assert engine_mod.window_share(mx, y) == 1.0
+    # group 5 spans 21 px: counted, not fitting; group 6 fits; group 7 is not interior
+    # (column 63 has no right neighbour)
+    mx[:, 40:48] = 40 + 3 * np.arange(8)
+    assert engine_mod.window_share(mx, y) == 0.5
+    mx[:, 32:] = np.nan
+    assert engine_mod.window_share(mx, y) == 0.0
+
+
+def test_group_pairs_only_where_most_groups_fit_a_window(device):
+    """One-channel engines build the group pairs only where at least
+    PAIRS_MIN_WINDOW_SHARE of the interior groups fit a row window, measured on
+    their own maps: the bench lens framed `same` (every group) keeps them; the
+    suite's wide lens framed to fit (the source sampled at a scale of about 2.4
+    at the centre: about 0.3 fit) does not, and its output is the same bytes.
+    uint8 RGBA keeps its pairs either way (they take no window)."""
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    size = (640, 480)
+    same = Undistorter(bench_calibration(size), channels=1, dtype=np.uint8, refine=1,
+                       device=device)
+    require_feature(same, "group_pairs")
+    assert same.window_share > 0.9
+    cal = suite_calibration("wide", size)
+    fit = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", refine=1, device=device)
+    assert fit.window_share < engine_mod.PAIRS_MIN_WINDOW_SHARE
+    assert "group_pairs" not in fit.features
+    assert fit.window_share == engine_mod.window_share(*fit.maps())
+    paired = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", refine=1, device=device)
+    paired._pair_options = lambda: []
+    paired._build_image_kernel()
+    assert "group_pairs" in paired.features
+    img = np.random.default_rng(31).integers(0, 256, (size[1], size[0]), dtype=np.uint8)
+    assert np.array_equal(fit(img), paired(img))
+    # the format from the first image: the share measured under the engine's lock
+    late = Undistorter(cal, framing="fit", refine=1, device=device)
+    assert np.array_equal(late(img), fit(img)) and "group_pairs" not in late.features
+    rgba = Undistorter(cal, channels=4, dtype=np.uint8, framing="fit", refine=1, device=device)
+    assert rgba.window_share is None and "group_pairs" in rgba.features
+
+
 @pytest.mark.parametrize("channels", [1, 4])
 def test_group_pairs_per_pixel(device, monkeypatch, channels):
     """The same with the source positions per pixel: 16 pixels per item (a

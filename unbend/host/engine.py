@@ -38,6 +38,7 @@ sampler is the same.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 
@@ -371,6 +372,39 @@ def _model_key(m) -> str:
     return repr(m.to_dict())
 
 
+#: x86 AVX2 group pairs (kernels/x86/rows.cl x86_pair: two interior 8-pixel groups
+#: sampled together where both fit a row window) pay off only where most groups fit:
+#: elsewhere both groups' preparation is thrown away and each is sampled alone.
+#: Measured (kernel, same process, against -DNO_GROUP_PAIRS; in brackets the share of
+#: interior groups that fit, window_share): framed to fit, the suite's wide lens (31 %),
+#: its Kannala-Brandt lens (13 %), a 122-degree lens (12 %) and a 190-degree fisheye,
+#: uint8, uint16 and float32 grey 0.90-1.01x (median 0.96x) at 640x480; framed
+#: `same` (94-99 %) 1.12-1.20x; the division lens framed to fit at 1280x960 (81 %)
+#: 1.02-1.04x.  One-channel engines build them only where at least this share fits
+#: (uint8 RGBA's pairs take no window and stay).
+PAIRS_MIN_WINDOW_SHARE = 0.5
+
+
+def window_share(map_x, map_y, row_step: int = 4) -> float:
+    """The share of the frame's interior 8-pixel groups (columns 8 k to 8 k + 7:
+    the kernel's groups; every ``row_step``-th row) whose bilinear taps fit the
+    x86 row window (kernels/x86/rows.cl ROW_WINDOW): every lane's pair column
+    within 14 px of the first lane's, every lane's top row at most one below the
+    lower of lanes 0 and 7.  Pixel centres at integer coordinates, as the maps
+    give them.  0 where no group is interior."""
+    h, w = map_x.shape
+    w8 = w - w % 8
+    with np.errstate(invalid="ignore"):
+        fx = np.floor(map_x[::row_step, :w8]).reshape(-1, w8 // 8, 8)
+        fy = np.floor(map_y[::row_step, :w8]).reshape(-1, w8 // 8, 8)
+        interior = ((fx >= 0) & (fx < w - 1) & (fy >= 0) & (fy < h - 1)).all(-1)
+        wo = fx - fx[..., :1]
+        wdy = fy - np.minimum(fy[..., :1], fy[..., 7:])
+        fits = interior & ((wo >= 0) & (wo <= 14) & (wdy <= 1)).all(-1)
+    n = int(np.count_nonzero(interior))
+    return float(np.count_nonzero(fits)) / n if n else 0.0
+
+
 def _check_stride(size) -> int:
     return frame_stride(size, FULL_CHECK_PIXELS)
 
@@ -667,6 +701,10 @@ class Undistorter:
         #: ["-DNO_GAIN_LATTICE=1"] where it found the gain on the lattice short of
         #: the tolerance and the per-pixel gain not
         self._extra_options = []
+        #: build options of the image program alone (_pair_options, per format);
+        #: window_share: the share of interior groups in a row window, where measured
+        self._image_options = []
+        self.window_share = None
         if self.opencv is not None:
             self.refine = 0
             if plan.refine == "auto":
@@ -690,6 +728,7 @@ class Undistorter:
     def _build_image_kernel(self) -> None:
         """The undistort program and kernel for ``self.plan``'s format."""
         w, h = self.size
+        self._image_options = self._pair_options()
         self._program = self._build(self.refine)
         knl = self._cl.Kernel(self._program, self.plan.kernel_name)
         # the scalar arguments once; _set_args sets the two frame buffers per call
@@ -701,6 +740,18 @@ class Undistorter:
         self._knl = knl
         # its launch size, once (the build options are fixed by now)
         self._image_launch = self._launch_size()
+
+    def _pair_options(self) -> list:
+        """["-DNO_GROUP_PAIRS=1"] for a one-channel bilinear engine on the x86
+        add-ons whose frame has fewer than PAIRS_MIN_WINDOW_SHARE of its interior
+        groups in a row window (measured on the engine's own maps), else []."""
+        self.window_share = None
+        if not (self.addons and self.vector_width == 8 and self.plan.channels == 1
+                and self.interpolation == "bilinear"):
+            return []
+        # a build: under _fix_format's lock, or in the constructor
+        self.window_share = window_share(*self._run_maps(self._maps_knl, lock=False))
+        return ["-DNO_GROUP_PAIRS=1"] if self.window_share < PAIRS_MIN_WINDOW_SHARE else []
 
     def _fix_format(self, image) -> None:
         """The first image of an engine whose channels or dtype were left to
@@ -806,7 +857,8 @@ class Undistorter:
         return get_program(self.context, undistort_source(self.addons),
                            self.plan.build_options(refine, self.vector_width,
                                                    self.pixels_per_item, image=image)
-                           + list(self._extra_options))
+                           + list(self._extra_options)
+                           + (list(self._image_options) if image else []))
 
     def _auto_key(self):
         return (self.device.int_ptr, _model_key(self.forward), _model_key(self.inverse),
@@ -1160,7 +1212,9 @@ class Undistorter:
         return dict(self._mapping_error)
 
     # ----------------------------------------------------------------- call
-    def _run_maps(self, knl):
+    def _run_maps(self, knl, lock: bool = True):
+        """The maps ``knl`` computes; ``lock=False`` where the caller holds the
+        engine's lock or no other thread can reach the engine yet (a build)."""
         cl = self._cl
         w, h = self.size
         mf = cl.mem_flags
@@ -1173,7 +1227,7 @@ class Undistorter:
             mx_g.release()
             raise
         try:
-            with self._lock:
+            with self._lock if lock else contextlib.nullcontext():
                 knl.set_args(mx_g, my_g, np.int32(w), np.int32(h))
                 cl.enqueue_nd_range_kernel(self.queue, knl, *self._launch_size(knl))
                 cl.enqueue_copy(self.queue, map_x, mx_g)

@@ -381,7 +381,9 @@ def _model_key(m) -> str:
 #: uint8, uint16 and float32 grey 0.90-1.01x (median 0.96x) at 640x480; framed
 #: `same` (94-99 %) 1.12-1.20x; the division lens framed to fit at 1280x960 (81 %)
 #: 1.02-1.04x.  One-channel engines build them only where at least this share fits
-#: (uint8 RGBA's pairs take no window and stay).
+#: (uint8 RGBA's pairs take no window and stay): framed to fit (shares 0.12-0.35), the
+#: grey kernels 0.99-1.13x (median 1.05x) the speed of the same engines with the pairs,
+#: on three suite lenses and three real ones (docs/performance-lenses.md).
 PAIRS_MIN_WINDOW_SHARE = 0.5
 
 

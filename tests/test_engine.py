@@ -1014,7 +1014,7 @@ def test_group_pairs_only_where_most_groups_fit_a_window(device):
     fit = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", refine=1, device=device)
     assert fit.window_share < engine_mod.PAIRS_MIN_WINDOW_SHARE
     assert "group_pairs" not in fit.features
-    assert fit.window_share == engine_mod.window_share(*fit.maps())
+    assert fit.window_share == engine_mod.window_share(*fit.maps()) == fit.info()["window_share"]
     paired = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", refine=1, device=device)
     paired._pair_options = lambda: []
     paired._build_image_kernel()

@@ -1573,6 +1573,7 @@ class Undistorter:
             "portable": self.portable,
             "addons": sorted(ADDONS) if self.addons else [],
             "features": self.features,
+            "window_share": self.window_share,
             "memory_bytes": int(getattr(self, "_buffer_bytes", 0)),
         }
 

@@ -383,7 +383,7 @@ def _model_key(m) -> str:
 #: 1.02-1.04x.  One-channel engines build them only where at least this share fits
 #: (uint8 RGBA's pairs take no window and stay): framed to fit (shares 0.12-0.35), the
 #: grey kernels 0.99-1.13x (median 1.05x) the speed of the same engines with the pairs,
-#: on three suite lenses and three real ones (docs/performance-lenses.md).
+#: on six suite lens and size cases and three real lenses (docs/performance-lenses.md).
 PAIRS_MIN_WINDOW_SHARE = 0.5
 
 

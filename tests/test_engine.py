@@ -992,6 +992,12 @@ def test_window_share_counts_the_groups_a_row_window_takes():
     # (column 63 has no right neighbour)
     mx[:, 40:48] = 40 + 3 * np.arange(8)
     assert engine_mod.window_share(mx, y) == 0.5
+    # per group, every row (window_groups): groups 0-4 and 7 not interior, 5 and 6
+    # interior, 6 alone fitting; the last row (no row below) not interior
+    interior, fits = engine_mod.window_groups(mx, y)
+    assert interior.shape == fits.shape == (h, w // 8)
+    assert (interior[:-1] == [0, 0, 0, 0, 0, 1, 1, 0]).all() and not interior[-1].any()
+    assert (fits[:-1] == [0, 0, 0, 0, 0, 0, 1, 0]).all() and not fits[-1].any()
     mx[:, 32:] = np.nan
     assert engine_mod.window_share(mx, y) == 0.0
 
@@ -1092,12 +1098,7 @@ def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
     fast = Undistorter(cal, channels=1, dtype=dtype, framing="fit", refine=2, device=device)
     require_feature(fast, "gather")
     mx, my = fast.maps()
-    fx = np.floor(mx).reshape(size[1], -1, 8)
-    fy = np.floor(my).reshape(size[1], -1, 8)
-    interior = ((fx >= 0) & (fx < size[0] - 1) & (fy >= 0) & (fy < size[1] - 1)).all(-1)
-    wo = fx - fx[..., :1]
-    wdy = fy - np.minimum(fy[..., :1], fy[..., 7:])
-    window = ((wo >= 0) & (wo <= 14) & (wdy <= 1)).all(-1)
+    interior, window = engine_mod.window_groups(mx, my)
     assert (interior & ~window).sum() > 0.1 * interior.sum()
     plain = _built_with(monkeypatch, "-DNO_GATHER=1", cal, channels=1, dtype=dtype,
                         framing="fit", refine=2, device=device)
@@ -1444,6 +1445,7 @@ for lens, points in (("opencv-fisheye", 8), ("bench", 8), ("bench", 16)):
     img = (np.arange(size[0] * size[1]) * 2654435761 % 251).astype(np.uint8).reshape(size[1], size[0])
     ref = to_dtype(remap_bilinear(img, tx, ty, u.border, u.border_value), np.uint8)
     out[f"{lens} {points}"] = {"features": u.features, "options": u._extra_options, "refine": u.refine,
+                 "window_share": u.window_share,
                  "maps": float(max(np.abs(mx - tx)[ok].max(), np.abs(my - ty)[ok].max())),
                  "lsb": int(np.abs(u(img).astype(int) - ref.astype(int)).max())}
 print(json.dumps(out))
@@ -1458,7 +1460,8 @@ def test_quad_lattice_with_16_lane_coordinates_matches_its_twin(device):
     within float32 rounding, on a direct model (the OpenCV fisheye, 8 points) and a
     Newton one (the bench lens, 8 and 16 points, with the steps refine='auto'
     takes), and its uint8 outputs are within 1 LSB of the
-    float64 bilinear at the twin's positions.  Skips where the runtime cannot
+    float64 bilinear at the twin's positions; without group pairs there, no
+    window share is measured (an extra maps run per build).  Skips where the runtime cannot
     run 16-lane coordinates there (a crash of that process)."""
     import json
     import subprocess
@@ -1475,6 +1478,8 @@ def test_quad_lattice_with_16_lane_coordinates_matches_its_twin(device):
         assert {"wide_coords", "lattice_full", "lattice_rows", "lattice_quad"} <= set(res["features"]), (lens, res)
         assert res["maps"] <= 2e-4, (lens, res)
         assert res["lsb"] <= 1, (lens, res)
+        # no group pairs with 16-lane coordinates, so no share measured for them
+        assert "group_pairs" not in res["features"] and res["window_share"] is None, (lens, res)
 
 
 def test_auto_refine_takes_the_full_lattice_where_it_is_within_tolerance(device):

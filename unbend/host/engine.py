@@ -387,13 +387,14 @@ def _model_key(m) -> str:
 PAIRS_MIN_WINDOW_SHARE = 0.5
 
 
-def window_share(map_x, map_y, row_step: int = 4) -> float:
-    """The share of the frame's interior 8-pixel groups (columns 8 k to 8 k + 7:
-    the kernel's groups; every ``row_step``-th row) whose bilinear taps fit the
-    x86 row window (kernels/x86/rows.cl ROW_WINDOW): every lane's pair column
-    within 14 px of the first lane's, every lane's top row at most one below the
-    lower of lanes 0 and 7.  Pixel centres at integer coordinates, as the maps
-    give them.  0 where no group is interior."""
+def window_groups(map_x, map_y, row_step: int = 1):
+    """(interior, fits): boolean arrays, one entry per 8-pixel group (columns
+    8 k to 8 k + 7, the kernel's groups; every ``row_step``-th row), whether
+    every lane's bilinear taps lie inside the frame, and whether the group is
+    interior and fits the x86 row window (kernels/x86/rows.cl ROW_WINDOW): every
+    lane's pair column within 14 px of the first lane's, every lane's top row
+    at most one below the lower of lanes 0 and 7.  Pixel centres at integer
+    coordinates, as the maps give them."""
     h, w = map_x.shape
     w8 = w - w % 8
     with np.errstate(invalid="ignore"):
@@ -403,6 +404,14 @@ def window_share(map_x, map_y, row_step: int = 4) -> float:
         wo = fx - fx[..., :1]
         wdy = fy - np.minimum(fy[..., :1], fy[..., 7:])
         fits = interior & ((wo >= 0) & (wo <= 14) & (wdy <= 1)).all(-1)
+    return interior, fits
+
+
+def window_share(map_x, map_y, row_step: int = 4) -> float:
+    """The share of the frame's interior 8-pixel groups (every ``row_step``-th
+    row) that fit the x86 row window (:func:`window_groups`).  0 where no group
+    is interior."""
+    interior, fits = window_groups(map_x, map_y, row_step)
     n = int(np.count_nonzero(interior))
     return float(np.count_nonzero(fits)) / n if n else 0.0
 
@@ -678,6 +687,7 @@ class Undistorter:
         self._lock = threading.Lock()
         self._mapping_error = None
         self._features = None
+        self._maps_feature_names = None
         self._launches: dict = {}
         self._buffers = None
         #: the steady-state call (REUSE_FRAME_BUFFERS): a _Frames of the buffers kept
@@ -751,9 +761,21 @@ class Undistorter:
         if not (self.addons and self.vector_width == 8 and self.plan.channels == 1
                 and self.interpolation == "bilinear"):
             return []
+        # the maps program is built without the format macros, so with the kernels'
+        # defaults (one channel, uint8, bilinear): where its compiler did not build
+        # the pairs (16-lane coordinates on AVX-512, no floor instruction), this
+        # engine's image program does not either, and the share would be unused
+        if "group_pairs" not in self._maps_features():
+            return []
         # a build: under _fix_format's lock, or in the constructor
         self.window_share = window_share(*self._run_maps(self._maps_knl, lock=False))
         return ["-DNO_GROUP_PAIRS=1"] if self.window_share < PAIRS_MIN_WINDOW_SHARE else []
+
+    def _maps_features(self) -> list:
+        """The features the maps program compiled (one launch, then cached)."""
+        if self._maps_feature_names is None:
+            self._maps_feature_names = program_features(self.queue, self._maps_program)
+        return list(self._maps_feature_names)
 
     def _fix_format(self, image) -> None:
         """The first image of an engine whose channels or dtype were left to
@@ -1544,7 +1566,7 @@ class Undistorter:
         compiler of this device built, not what the host asked for."""
         if self._features is None:
             if self._program is None:    # the format not known yet: the maps program's
-                return program_features(self.queue, self._maps_program)
+                return self._maps_features()
             self._features = program_features(self.queue, self._program)
         return list(self._features)
 

@@ -620,6 +620,30 @@ def make_result(problem: ScaledProblem, z: np.ndarray, fval: float, iterations: 
                        converged=bool(converged), message=str(message), method=method)
 
 
+def gradient_or_stop(problem: ScaledProblem, z: np.ndarray, f: float, k: int,
+                     crit: Criteria, timer: Timer, method: str):
+    """The checks the gradient methods (steepest descent, Fletcher-Reeves) make at
+    the top of iteration ``k``: ``(g, gnorm, None)`` to go on (the central-difference
+    gradient at ``z`` and its norm), or ``(None, None, result)`` where the objective
+    or the gradient is not finite, the gradient norm is within ``grad_tol``
+    (converged) or ``max_iter`` is reached."""
+    if not math.isfinite(f):
+        return None, None, make_result(problem, z, f, k, timer, False,
+                                       "objective is not finite", method)
+    g, _ = central_gradient(problem.f, z, crit.grad_delta)
+    gnorm = float(np.linalg.norm(g))
+    if gnorm <= crit.grad_tol:
+        return None, None, make_result(problem, z, f, k, timer, True,
+                                       f"gradient norm {gnorm:.3g} <= grad_tol", method)
+    if not math.isfinite(gnorm):
+        return None, None, make_result(problem, z, f, k, timer, False,
+                                       "gradient is not finite", method)
+    if k >= crit.max_iter:
+        return None, None, make_result(problem, z, f, k, timer, False,
+                                       f"max_iter ({crit.max_iter}) reached", method)
+    return g, gnorm, None
+
+
 def check_no_options(method: str, options: dict) -> None:
     """Reject unknown method options with a ValueError naming them."""
     if options:

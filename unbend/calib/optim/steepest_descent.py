@@ -4,14 +4,11 @@ Based on: thesis §2.6.1, Eq 2-3.
 """
 from __future__ import annotations
 
-import math
 from typing import Callable, Optional
 
-import numpy as np
-
 from .common import (DEFAULT_LINE_SEARCH_MAX_STEP, Criteria, OptimResult, ScaledProblem,
-                     Timer, as_scale, as_vector, call_callback, central_gradient,
-                     check_no_options, make_result, powell_line_search, resolve_criteria)
+                     Timer, as_scale, as_vector, call_callback, check_no_options,
+                     gradient_or_stop, make_result, powell_line_search, resolve_criteria)
 
 __all__ = ["steepest_descent"]
 
@@ -73,20 +70,9 @@ def steepest_descent(fun: Optional[Callable], x0, scale=None,
     f = problem.f(z)
     k = 0
     while True:
-        if not math.isfinite(f):
-            return make_result(problem, z, f, k, timer, False,
-                               "objective is not finite", METHOD)
-        g, _ = central_gradient(problem.f, z, crit.grad_delta)
-        gnorm = float(np.linalg.norm(g))
-        if gnorm <= crit.grad_tol:
-            return make_result(problem, z, f, k, timer, True,
-                               f"gradient norm {gnorm:.3g} <= grad_tol", METHOD)
-        if not math.isfinite(gnorm):
-            return make_result(problem, z, f, k, timer, False,
-                               "gradient is not finite", METHOD)
-        if k >= crit.max_iter:
-            return make_result(problem, z, f, k, timer, False,
-                               f"max_iter ({crit.max_iter}) reached", METHOD)
+        g, gnorm, stop = gradient_or_stop(problem, z, f, k, crit, timer, METHOD)
+        if stop is not None:
+            return stop
         ls = powell_line_search(problem.f, z, f, -g, max_step, crit.min_step)
         if not ls.success:
             return make_result(problem, z, f, k, timer, True,

@@ -101,8 +101,8 @@ def select_model(lines, image_size, candidates=None, folds: int = FOLDS, optimiz
     ``cv_mean_px``, ``cv_se_px``, ``cv_folds_px``, ``time_s``, ``status``)
     and the all-data :class:`~unbend.calib.calibrate.ForwardFit` by row index.
     """
-    from .calibrate import (CalibrationFailed, LineSet, Parametrisation, check_forward,
-                            fit_forward, line_straightness)
+    from .calibrate import (CalibrationFailed, Parametrisation, check_forward, fit_forward,
+                            line_straightness)
     from .model import parse_model_name
     from .optim import Criteria
 

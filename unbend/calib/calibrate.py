@@ -34,11 +34,11 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable
 
 import numpy as np
 
-from .._validate import fail, one_of
+from .._validate import one_of
 from ..errors import CalibrationError
 from .calfile import Calibration
 from .inverse import (DEFAULT_MAX_FOV, fit_inverse, fold_check, framing_scale, mapping_error,

@@ -27,8 +27,6 @@ px), as everywhere in ``fit``.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 __all__ = ["RULES", "PATTERN_CHECK_PX", "PATTERN_POOR_PX", "verdict"]

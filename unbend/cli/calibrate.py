@@ -154,7 +154,6 @@ def run(args) -> int:
         allp = []
         for f in args.points:
             allp += load_lines(f)
-        k0 = len(lines_train)
         for k, l in enumerate(allp, start=1):
             if args.holdout and not inputs and k % args.holdout == 0:
                 lines_hold.append(l)

@@ -21,6 +21,24 @@ def _refine(s: str):
     raise argparse.ArgumentTypeError(f"expected auto or 0 to {REFINE_STEPS[-1]}, got {s!r}")
 
 
+def add_engine_options(p: argparse.ArgumentParser) -> None:
+    """The engine's options that `correct` and `video` share: --framing, --border,
+    --border-value, --interpolation, --refine and --device."""
+    p.add_argument("--framing", default="same", choices=("same", "fit", "fill"),
+                   help="output framing (default %(default)s)")
+    p.add_argument("--border", default="constant", choices=("constant", "replicate"),
+                   help="samples outside the input: constant value or nearest edge (default %(default)s)")
+    p.add_argument("--border-value", type=float, default=0.0, metavar="V",
+                   help="value of --border constant (default 0)")
+    p.add_argument("--interpolation", default="bilinear", choices=("bilinear", "nearest", "bicubic"),
+                   help="resampling: bilinear, nearest (one source pixel, e.g. depth or label "
+                        "images) or bicubic (as OpenCV's INTER_CUBIC) (default %(default)s)")
+    p.add_argument("--refine", type=_refine, default="auto", metavar="auto|0..4",
+                   help="Newton steps after the closed-form inverse (default auto: the fewest "
+                        "within 0.01 px)")
+    add_device_option(p)
+
+
 def _positive_int(s: str) -> int:
     try:
         v = int(s)
@@ -63,19 +81,7 @@ def add_parser(sub, verb):
                         "images, unbend's and OpenCV's maps side by side; nothing is written")
     p.add_argument("--pattern", default="9x6", metavar="CxR",
                    help="with --check: inner corners of the chessboard (default %(default)s)")
-    p.add_argument("--framing", default="same", choices=("same", "fit", "fill"),
-                   help="output framing (default %(default)s)")
-    p.add_argument("--border", default="constant", choices=("constant", "replicate"),
-                   help="samples outside the input: constant value or nearest edge (default %(default)s)")
-    p.add_argument("--border-value", type=float, default=0.0, metavar="V",
-                   help="value of --border constant (default 0)")
-    p.add_argument("--interpolation", default="bilinear", choices=("bilinear", "nearest", "bicubic"),
-                   help="resampling: bilinear, nearest (one source pixel, e.g. depth or label "
-                        "images) or bicubic (as OpenCV's INTER_CUBIC) (default %(default)s)")
-    p.add_argument("--refine", type=_refine, default="auto", metavar="auto|0..4",
-                   help="Newton steps after the closed-form inverse (default auto: the fewest "
-                        "within 0.01 px)")
-    add_device_option(p)
+    add_engine_options(p)
     p.add_argument("--rescale", action="store_true",
                    help="correct images of another size than the calibration's, with its aspect "
                         "ratio, by rescaling the calibration to them (e.g. 1920x1080 -> 1280x720)")

@@ -210,7 +210,6 @@ def _run_fisheye(args, cal) -> int:
 
     from ..calib.calibrate import inverse_report
     from ..calib.inverse import field_of_view
-    from ..errors import CalibrationError
 
     f = cal.fisheye
     if cal.inverse is not None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._common import Progress, add_device_option, check_output_file, print_json
+from ._common import Progress, check_output_file, print_json
 
 #: the --codec default per container (the output's suffix); others: mp4v
 DEFAULT_CODECS = {".avi": "MJPG", ".mkv": "mp4v", ".mp4": "mp4v", ".mov": "mp4v"}
@@ -15,7 +15,7 @@ def default_codec(output) -> str:
     from pathlib import Path
 
     return DEFAULT_CODECS.get(Path(str(output)).suffix.lower(), "mp4v") if output else "mp4v"
-from .correct import _positive_int, _quiet_opencv, _refine
+from .correct import _positive_int, _quiet_opencv, add_engine_options
 
 
 def _positive_float(s: str) -> float:
@@ -59,18 +59,7 @@ def add_parser(sub, verb):
                         "lossless)")
     p.add_argument("--fps", type=_positive_float, default=None,
                    help="output frame rate (default: the input's)")
-    p.add_argument("--framing", default="same", choices=("same", "fit", "fill"),
-                   help="output framing (default %(default)s)")
-    p.add_argument("--border", default="constant", choices=("constant", "replicate"),
-                   help="samples outside the input (default %(default)s)")
-    p.add_argument("--border-value", type=float, default=0.0, metavar="V",
-                   help="value of --border constant (default 0)")
-    p.add_argument("--interpolation", default="bilinear", choices=("bilinear", "nearest", "bicubic"),
-                   help="resampling: bilinear, nearest (one source pixel, e.g. depth or label "
-                        "images) or bicubic (as OpenCV's INTER_CUBIC) (default %(default)s)")
-    p.add_argument("--refine", type=_refine, default="auto", metavar="auto|0..4",
-                   help="Newton steps after the closed-form inverse (default auto)")
-    add_device_option(p)
+    add_engine_options(p)
     p.add_argument("--rescale", action="store_true",
                    help="frames of another size than the calibration's, with its aspect ratio: "
                         "rescale the calibration to them")

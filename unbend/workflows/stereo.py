@@ -48,8 +48,6 @@ four orders, the one whose disparities vary least), for every method alike.
 """
 from __future__ import annotations
 
-import math
-import os
 import re
 import time
 from dataclasses import dataclass, field

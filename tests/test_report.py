@@ -65,6 +65,32 @@ def test_png_is_written_and_readable(tmp_path):
     assert [t[:3] for t in rep["panels"]] == ["(1)", "(2)", "(3)", "(4)"], rep["panels"]
 
 
+def test_every_text_lies_inside_the_figure(tmp_path, monkeypatch):
+    """The figure's own texts (the title and the footer, whose inverse-error rows
+    wrap at FOOTER_PER_LINE steps a line) and the panel titles fit the page:
+    with steps 0 to 4 the footer took one line once and ran off both sides."""
+    import unbend.workflows.report as report
+
+    seen = {}
+    real = report._atomic_save
+
+    def keep(fig, p, fmt):
+        seen["fig"] = fig
+        real(fig, p, fmt)
+
+    monkeypatch.setattr(report, "_atomic_save", keep)
+    write_report(_calibration(), tmp_path / "report.png")
+    fig = seen["fig"]
+    renderer = fig.canvas.get_renderer()
+    page = fig.bbox
+    texts = list(fig.texts) + [a.title for a in fig.axes if a.get_title()]
+    assert len(fig.texts) >= 2          # the title and the footer
+    for t in texts:
+        box = t.get_window_extent(renderer)
+        assert (box.x0 >= page.x0 and box.x1 <= page.x1 and box.y0 >= page.y0
+                and box.y1 <= page.y1), (t.get_text()[:60], box, page)
+
+
 def test_without_per_line_data_and_without_inverse(tmp_path):
     cal = _calibration(per_line=False)
     cal.inverse = None  # fitted on the fly, as inspect does

@@ -49,6 +49,11 @@ MAX_FULL_PIXELS = 1_100_000
 _MISSING = "--plot needs matplotlib: pip install 'unbend[plot]'"
 
 
+
+#: inverse-error entries (0, 1, ... Newton steps) per line of the report's footer
+FOOTER_PER_LINE = 3
+
+
 def _matplotlib():
     """``(Figure, FigureCanvasAgg)``, or the clear error when matplotlib is missing."""
     try:
@@ -381,7 +386,10 @@ def write_report(cal, path, dpi: int = 110) -> dict:
     # fixed layout, in inches (a layout engine costs more than the drawing): margins for the
     # titles, labels and colour bars; the frame panels keep the frame's aspect
     fig_w, left, right, gap = 14.5, 0.75, 0.95, 1.7
-    top, row_gap, bottom = 1.15, 1.15, 1.05
+    tol, max_refine = _engine_policy()
+    # the footer's inverse-error rows, FOOTER_PER_LINE steps a line, each line 0.16 in
+    footer_lines = -(-(max_refine + 1) // FOOTER_PER_LINE)
+    top, row_gap, bottom = 1.15, 1.15, 0.89 + 0.16 * footer_lines
     slot_w = (fig_w - left - right - gap) / 2
     panel_h = min(max((slot_w - 0.3) * h / w, 2.6), 7.0)
     fig_h = top + 2 * panel_h + row_gap + bottom
@@ -401,7 +409,6 @@ def write_report(cal, path, dpi: int = 110) -> dict:
     else:
         inv, dom = cal.inverse_for("same")
     scale = float(dom.get("scale", 1.0))
-    tol, max_refine = _engine_policy()
     maps = inverse_error_maps(cal.forward, inv, (w, h), scale, max_refine=max_refine)
     choice = _engine_choice(maps["stats"], tol, max_refine)
 
@@ -434,8 +441,10 @@ def write_report(cal, path, dpi: int = 110) -> dict:
                  f"forward {_name(f)}, centre ({f.centre[0]:.2f}, {f.centre[1]:.2f}); "
                  f"inverse {_name(inv)}, framing {dom.get('framing', 'same')}, scale {scale:.4g}",
                  fontsize=13, y=1 - 0.1 / fig_h, va="top")
-    rows = "   ".join(f"refine={i}: RMS {_fmt(s['rms_px'])} px, max {_fmt(s['max_px'])} px"
-                      + ("  <- engine" if i == choice else "") for i, s in enumerate(st))
+    cells = [f"refine={i}: RMS {_fmt(s['rms_px'])} px, max {_fmt(s['max_px'])} px"
+             + ("  <- engine" if i == choice else "") for i, s in enumerate(st)]
+    rows = "\n".join("   ".join(cells[i:i + FOOTER_PER_LINE])
+                     for i in range(0, len(cells), FOOTER_PER_LINE))
     fig.text(0.5, 0.12 / fig_h,
              f"Inverse error (float64, source px): {rows}\n"
              f"Engine refine=auto: the fewest Newton steps (0..{max_refine}) with max error <= "

@@ -269,8 +269,8 @@ def _run_export(args) -> int:
     if args.fit:
         return _run_export_fit(args, cal, out)
     if cal.opencv is None and args.maps:
-        raise CalibrationError("--maps is for OpenCV calibrations; a Brown calibration is always "
-                               "exported as maps")
+        raise CalibrationError("--maps is for OpenCV calibrations; a Brown or fisheye-family "
+                               "(division, Kannala-Brandt) calibration is always exported as maps")
     s = export_opencv(cal, out, framing=args.framing, include_maps=args.maps or None,
                       base64=args.base64)
     if args.json:
@@ -280,7 +280,9 @@ def _run_export(args) -> int:
         name = "OpenCV fisheye model" if s["kind"] == "opencv-fisheye" else "OpenCV model"
         print(f"{args.calibration}: {name} -> {', '.join(s['keys'])}")
     else:
-        print(f"{args.calibration}: Brown model -> float32 maps {s['image_size'][0]}x"
+        kind = getattr(cal.forward, "kind", "brown")
+        model = {"brown": "Brown", "kannala-brandt": "Kannala-Brandt"}.get(kind, kind)
+        print(f"{args.calibration}: {model} model -> float32 maps {s['image_size'][0]}x"
               f"{s['image_size'][1]} (framing {s['framing']}, scale {s['scale']:.6f}); "
               f"use cv2.remap(src, map_x, map_y, cv2.INTER_LINEAR)")
         if s["unmapped_pixels"]:

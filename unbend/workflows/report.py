@@ -49,7 +49,6 @@ MAX_FULL_PIXELS = 1_100_000
 _MISSING = "--plot needs matplotlib: pip install 'unbend[plot]'"
 
 
-
 #: inverse-error entries (0, 1, ... Newton steps) per line of the report's footer
 FOOTER_PER_LINE = 3
 

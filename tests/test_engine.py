@@ -1108,6 +1108,97 @@ def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
     assert np.array_equal(fast(img), plain(img))
 
 
+def _opencv_fisheye_zoomed_out(size):
+    """An OpenCV fisheye (a direct model, 180 degrees across the width) with its new
+    camera matrix at half the focal length: the frame reaches past the source above
+    and below."""
+    from unbend.calib.opencv_fisheye import OpenCVFisheyeModel
+    from unbend.calib.opencv_io import opencv_calibration
+
+    w, h = size
+    f = w / math.pi                     # 180 degrees across the width
+    K = np.array([[f, 0.0, (w - 1) / 2 - 0.005 * w], [0.0, f, (h - 1) / 2 + 0.004 * h],
+                  [0.0, 0.0, 1.0]])
+    Knew = K.copy()
+    Knew[0, 0] = Knew[1, 1] = 0.5 * f
+    return opencv_calibration(OpenCVFisheyeModel(K, (-0.012, 0.018, -0.010, 0.0021), Knew), size)
+
+
+@pytest.mark.parametrize("lens,channels,dtype,interpolation", [
+    ("wide", 1, np.uint8, "bilinear"),
+    ("wide", 4, np.uint8, "bilinear"),
+    ("wide", 1, np.float32, "nearest"),
+    ("kannala-brandt", 3, np.uint8, "bilinear"),
+    ("kannala-brandt", 1, np.uint16, "bilinear"),
+    ("opencv-fisheye-out", 1, np.uint8, "bilinear"),
+])
+def test_block_skip_changes_no_byte(device, monkeypatch, lens, channels, dtype, interpolation):
+    """The row lattice's blocks whose source positions all lie outside the image
+    (kernels/lattice.cl BLOCK_SKIP: the constant border stored without their
+    positions) give the bytes of the kernel that computes every position, on wide
+    and fisheye lenses framed to fit (Newton models) and an OpenCV fisheye zoomed out
+    (a direct model), for the bilinear and
+    nearest samplers; the engine builds it from its own maps' share of such blocks
+    (outside_block_share), and that share is the one the kernel skips.  Not with the
+    replicate border."""
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    size = (640, 256)
+    if lens == "opencv-fisheye-out":
+        # keep the direct model's lattice whatever its measured error: the bytes are compared
+        monkeypatch.setattr(engine_mod, "DIRECT_LATTICE_TOLERANCE_PX", 1.0)
+        cal = _opencv_fisheye_zoomed_out(size)
+        framing = "same"
+    else:
+        cal = suite_calibration(lens, size)
+        framing = "fit"
+    kw = dict(channels=channels, dtype=dtype, framing=framing, interpolation=interpolation,
+              device=device)
+    fast = Undistorter(cal, **kw)
+    if "lattice_rows" not in fast.features:
+        pytest.skip("the row lattice is for CPU devices (64 pixels per work item)")
+    assert fast.block_skip_share >= max(0.05, engine_mod.BLOCK_SKIP_MIN_SHARE), fast.block_skip_share
+    assert "block_skip" in fast.features
+    monkeypatch.setattr(engine_mod, "BLOCK_SKIP_MIN_SHARE", 2.0)
+    plain = Undistorter(cal, **kw)
+    assert set(fast.features) - set(plain.features) == {"block_skip"}
+    w, h = size
+    shape = (h, w) if channels == 1 else (h, w, channels)
+    img = textured(shape, dtype, seed=31)
+    out = fast(img)
+    assert np.array_equal(out.view(np.uint8), plain(img).view(np.uint8))
+    # the share the host measured is the share the kernel skipped: a border value no
+    # sampled pixel of this image takes, stored by the skip only where it is built
+    mx, my = fast.maps()
+    share = engine_mod.outside_block_share(mx, my, int(fast._defines()["LATTICE_ROWS"]))
+    assert share == fast.block_skip_share
+    rep = Undistorter(cal, border="replicate", **kw)
+    assert "block_skip" not in rep.features and rep.block_skip_share is None
+
+
+def test_outside_block_share_counts_the_kernels_blocks():
+    """outside_block_share: blocks of R rows from every multiple of R by the 64
+    columns of a work item (the last item's from the right edge), out on one side
+    beyond the margin, NaN counted as inside; against a loop over the blocks."""
+    rng = np.random.default_rng(5)
+    h, w, rows = 37, 150, 4
+    mx = rng.uniform(-20, w + 20, (h, w)).astype(np.float32)
+    my = rng.uniform(-20, h + 20, (h, w)).astype(np.float32)
+    mx[:12, :70] = -9.0                    # out on the left: the first items' top blocks
+    my[20:, 86:] = h + 10.0                # out below: the last item's lower blocks
+    my[21, 100] = np.nan                   # counted as inside: block 20-23 of that item is not out
+    starts = [0, 64, w - 64]
+    n = out = 0
+    for vt in range(0, h, rows):
+        for u in starts:
+            X, Y = mx[vt:vt + rows, u:u + 64], my[vt:vt + rows, u:u + 64]
+            n += 1
+            out += bool((X < -4).all() or (X > w + 3).all() or (Y < -4).all() or (Y > h + 3).all())
+    got = engine_mod.outside_block_share(mx, my, rows)
+    assert out == 3 + 4 and got == out / n      # rows 0-11 left; 24-36 below (the last block one row)
+    assert engine_mod.outside_block_share(mx[:, :40], my[:, :40], rows) == 0.0
+
+
 def _built_with(monkeypatch, option, *args, **kwargs):
     """An Undistorter whose programs are built with the extra ``option``."""
     real = engine_mod.get_program
@@ -1423,6 +1514,7 @@ E.get_program = lambda ctx, src, opts=(): real(ctx, src, list(opts) + ["-DCW=16"
 E.DIRECT_LATTICE_TOLERANCE_PX = 1.0     # keep it on the fisheye too: the twin is the reference
 size = (1024, 190)
 out = {}
+CANDIDATES = E.LATTICE_CANDIDATES
 for lens, points in (("opencv-fisheye", 8), ("bench", 8), ("bench", 16)):
     E.LATTICE_CANDIDATES = (E.QUAD_LATTICE_2D_OPTIONS if points == 8 else E.QUAD16_LATTICE_2D_OPTIONS,)
     E._auto_cache.clear()
@@ -1448,6 +1540,17 @@ for lens, points in (("opencv-fisheye", 8), ("bench", 8), ("bench", 16)):
                  "window_share": u.window_share,
                  "maps": float(max(np.abs(mx - tx)[ok].max(), np.abs(my - ty)[ok].max())),
                  "lsb": int(np.abs(u(img).astype(int) - ref.astype(int)).max())}
+# the block skip with 16-lane coordinates: the wide lens framed to fit, against the same
+# engine computing every position
+E.LATTICE_CANDIDATES = CANDIDATES
+E._auto_cache.clear()
+cal = suite_calibration("wide", size)
+a = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=dev)
+E.BLOCK_SKIP_MIN_SHARE = 2.0
+b = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=dev)
+img = (np.arange(size[0] * size[1]) * 2654435761 % 251).astype(np.uint8).reshape(size[1], size[0])
+out["block skip"] = {"features": a.features, "plain": b.features, "share": a.block_skip_share,
+                     "same": bool(np.array_equal(a(img), b(img)))}
 print(json.dumps(out))
 """
 
@@ -1461,7 +1564,8 @@ def test_quad_lattice_with_16_lane_coordinates_matches_its_twin(device):
     Newton one (the bench lens, 8 and 16 points, with the steps refine='auto'
     takes), and its uint8 outputs are within 1 LSB of the
     float64 bilinear at the twin's positions; without group pairs there, no
-    window share is measured (an extra maps run per build).  Skips where the runtime cannot
+    window share is measured (an extra maps run per build); the block skip (the wide
+    lens framed to fit) gives the bytes of the kernel without it.  Skips where the runtime cannot
     run 16-lane coordinates there (a crash of that process)."""
     import json
     import subprocess
@@ -1472,6 +1576,7 @@ def test_quad_lattice_with_16_lane_coordinates_matches_its_twin(device):
         pytest.skip(f"16-lane coordinates crashed the runtime on this CPU (signal {-p.returncode})")
     assert p.returncode == 0, p.stderr[-3000:]
     r = json.loads(p.stdout.strip().splitlines()[-1])
+    skip = r.pop("block skip", None)
     for lens, res in r.items():
         if "skip" in res:
             pytest.skip(res["skip"])
@@ -1480,6 +1585,9 @@ def test_quad_lattice_with_16_lane_coordinates_matches_its_twin(device):
         assert res["lsb"] <= 1, (lens, res)
         # no group pairs with 16-lane coordinates, so no share measured for them
         assert "group_pairs" not in res["features"] and res["window_share"] is None, (lens, res)
+    # the block skip (wide lens framed to fit): built where the blocks are out, same bytes
+    assert {"wide_coords", "lattice_rows", "block_skip"} <= set(skip["features"]), skip
+    assert "block_skip" not in skip["plain"] and skip["share"] >= 0.05 and skip["same"], skip
 
 
 def test_auto_refine_takes_the_full_lattice_where_it_is_within_tolerance(device):

@@ -167,7 +167,7 @@ _PROBE = """
     FEATURE_WIDE_COORDS | FEATURE_FAST_RECIP | FEATURE_LATTICE | FEATURE_ROW_POLY | \
     FEATURE_NEWTON_WRITTEN_OUT | FEATURE_FLOOR_PS | FEATURE_INTERIOR_ROUND | \
     FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS | FEATURE_LATTICE_DENSE | FEATURE_GROUP_PAIRS | \
-    FEATURE_LATTICE_QUAD))
+    FEATURE_LATTICE_QUAD | FEATURE_BLOCK_SKIP))
 """
 
 _index = None
@@ -276,7 +276,8 @@ def test_x86_addons_compile_for_each_level(level):
 @pytest.mark.parametrize("level", ["x86-64-v3", "x86-64-v4"])
 def test_coordinate_lattices_compile_for_each_level(level):
     """The full and two-dimensional coordinate lattices (-DLATTICE_FULL,
-    -DLATTICE_ROWS, -DLATTICE_POINTS: refine='auto''s candidates; PPW 64) for every model shape, uint8 grey and RGBA, for
+    -DLATTICE_ROWS, -DLATTICE_POINTS: refine='auto''s candidates; PPW 64; the grey ones
+    with the block skip, -DBLOCK_SKIP) for every model shape, uint8 grey and RGBA, for
     AVX2 (CW 8) and AVX-512 (CW 16, which this machine may not have): no
     errors, and the features kernel reports the lattice the options ask for."""
     target = ["-target", "x86_64-unknown-linux-gnu", f"-march={level}", "-cl-std=CL1.2"]
@@ -290,7 +291,9 @@ def test_coordinate_lattices_compile_for_each_level(level):
             for ch in (1, 4):
                 key = f"{label} r{refine} c{ch} {' '.join(extra)}"
                 opts = base.with_format(ch, np.dtype(np.uint8)).build_options(refine, vw, ppw)
-                errors, features = compile_check(src, target, opts + list(extra))
+                # the block skip on the grey builds (the engine adds it where blocks are out)
+                skip = ["-DBLOCK_SKIP=1"] if ch == 1 else []
+                errors, features = compile_check(src, target, opts + list(extra) + skip)
                 if errors:
                     bad[key] = errors[:3]
                     continue
@@ -300,5 +303,7 @@ def test_coordinate_lattices_compile_for_each_level(level):
                 assert ("lattice_dense" in features) == ("-DLATTICE_POINTS=32" in extra), (
                     key, features)
                 assert ("lattice_quad" in features) == ("-DLATTICE_QUAD=1" in extra), (
+                    key, features)
+                assert ("block_skip" in features) == bool(skip and "lattice_rows" in features), (
                     key, features)
     assert not bad, f"{len(bad)} lattice variants fail to compile for {level}: {bad}"

@@ -387,6 +387,42 @@ def _model_key(m) -> str:
 PAIRS_MIN_WINDOW_SHARE = 0.5
 
 
+#: The row lattice's blocks (LATTICE_ROWS rows by the 64 columns of a work item) whose
+#: source positions all lie outside the image on one side take the constant border without
+#: their positions where the image program is built with -DBLOCK_SKIP (kernels/lattice.cl).
+#: Measured (kernel, same process, against the same engine without it; every output
+#: identical): framed to fit, where a quarter to a third of the blocks are out (the suite's
+#: wide and Kannala-Brandt lenses, a real 122-degree lens), 1.02-1.14x; framed `same`,
+#: where none is, 0.98-1.02x.  Engines whose own maps show at least this share of such
+#: blocks build it (docs/performance-lenses.md).
+BLOCK_SKIP_MIN_SHARE = 0.05
+#: the kernel's test: every lattice position of the block's two lattice rows beyond -4 or
+#: W + 3 (H + 3); the host's estimate takes every pixel of the block beyond the same bounds
+BLOCK_SKIP_MARGIN = 4.0
+
+
+def outside_block_share(map_x, map_y, rows: int, columns: int = 64,
+                        margin: float = BLOCK_SKIP_MARGIN) -> float:
+    """The share of the frame's lattice blocks (``rows`` rows from every multiple of
+    ``rows``, by the ``columns`` columns of a work item, the last item's taken from
+    the right edge as the kernel takes them) whose source positions all lie beyond
+    ``margin`` px outside the image on one side: left of ``-margin``, right of
+    ``W - 1 + margin``, above ``-margin`` or below ``H - 1 + margin``.  Pixel centres
+    at integer coordinates, as the maps give them; NaN positions count as inside."""
+    h, w = map_x.shape
+    if w < columns or rows < 1:
+        return 0.0
+    starts = [min(u, w - columns) for u in range(0, w, columns)]
+    cols = np.array(starts)[:, None] + np.arange(columns)            # items x columns
+    X, Y = map_x[:, cols], map_y[:, cols]                             # H x items x columns
+    with np.errstate(invalid="ignore"):
+        sides = np.stack([(X < -margin).all(-1), (X > w - 1 + margin).all(-1),
+                          (Y < -margin).all(-1), (Y > h - 1 + margin).all(-1)])
+    tops = np.arange(0, h, rows)
+    out = np.logical_and.reduceat(sides, tops, axis=1).any(0)         # blocks x items
+    return float(out.mean())
+
+
 def window_groups(map_x, map_y, row_step: int = 1):
     """(interior, fits): boolean arrays, one entry per 8-pixel group (columns
     8 k to 8 k + 7, the kernel's groups; every ``row_step``-th row), whether
@@ -717,6 +753,11 @@ class Undistorter:
         #: window_share: the share of interior groups in a row window, where measured
         self._image_options = []
         self.window_share = None
+        #: block_skip_share: the share of the row lattice's blocks outside the image
+        #: (outside_block_share), where measured; -DBLOCK_SKIP where it is at least
+        #: BLOCK_SKIP_MIN_SHARE
+        self.block_skip_share = None
+        self._maps_cache = None
         if self.opencv is not None:
             self.refine = 0
             if plan.refine == "auto":
@@ -740,7 +781,9 @@ class Undistorter:
     def _build_image_kernel(self) -> None:
         """The undistort program and kernel for ``self.plan``'s format."""
         w, h = self.size
-        self._image_options = self._pair_options()
+        self._maps_cache = None
+        self._image_options = self._pair_options() + self._skip_options()
+        self._maps_cache = None
         self._program = self._build(self.refine)
         knl = self._cl.Kernel(self._program, self.plan.kernel_name)
         # the scalar arguments once; _set_args sets the two frame buffers per call
@@ -768,8 +811,27 @@ class Undistorter:
         if "group_pairs" not in self._maps_features():
             return []
         # a build: under _fix_format's lock, or in the constructor
-        self.window_share = window_share(*self._run_maps(self._maps_knl, lock=False))
+        self.window_share = window_share(*self._build_maps())
         return ["-DNO_GROUP_PAIRS=1"] if self.window_share < PAIRS_MIN_WINDOW_SHARE else []
+
+    def _build_maps(self):
+        """The engine's own maps, once per image build (a build: under _fix_format's
+        lock, or in the constructor)."""
+        if self._maps_cache is None:
+            self._maps_cache = self._run_maps(self._maps_knl, lock=False)
+        return self._maps_cache
+
+    def _skip_options(self) -> list:
+        """["-DBLOCK_SKIP=1"] for an engine on the row lattice with the constant border
+        and the bilinear or nearest sampler, whose own maps show at least
+        BLOCK_SKIP_MIN_SHARE of the lattice blocks outside the image, else []."""
+        self.block_skip_share = None
+        rows = int(self._defines().get("LATTICE_ROWS", 1))
+        if (self.border != "constant" or self.interpolation not in ("bilinear", "nearest")
+                or rows < 2 or "lattice_rows" not in self._maps_features()):
+            return []
+        self.block_skip_share = outside_block_share(*self._build_maps(), rows)
+        return ["-DBLOCK_SKIP=1"] if self.block_skip_share >= BLOCK_SKIP_MIN_SHARE else []
 
     def _maps_features(self) -> list:
         """The features the maps program compiled (one launch, then cached)."""
@@ -1596,6 +1658,7 @@ class Undistorter:
             "addons": sorted(ADDONS) if self.addons else [],
             "features": self.features,
             "window_share": self.window_share,
+            "block_skip_share": self.block_skip_share,
             "memory_bytes": int(getattr(self, "_buffer_bytes", 0)),
         }
 

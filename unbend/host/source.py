@@ -85,6 +85,10 @@ FEATURES = {
                                        "source line PREFETCH_ROWS rows below its taps"),
     "gather": (131072, "NO_GATHER", "x86 AVX2 bilinear, uint8 and uint16 grey: the taps of interior "
                                     "groups the row windows miss by vpgatherdd"),
+    "block_skip": (262144, None, "the row lattice's blocks whose source positions all lie "
+                                 "outside the image on one side stored as the constant border "
+                                 "without their positions (-DBLOCK_SKIP; the engine builds it "
+                                 "where its own maps show such blocks)"),
 }
 
 

@@ -77,6 +77,7 @@
 #define COORDINATE_GROUPS(PER_GROUP)                                                         \
     LATTICE_DECL2                                                                            \
     for (int b_ = 0;;) {                                                                     \
+        PER_GROUP##_SKIP                                                                     \
         for (int r_ = 0; r_ < LATTICE_ROWS; ++r_) {                                          \
             const int v = vt + r_ < H ? vt + r_ : H - 1;                                     \
             const float tr = vb > vtc ? (float)(v - vtc) / (float)(vb - vtc) : 0.0f;         \
@@ -95,6 +96,27 @@
     LATTICE_DECL                                                                             \
     FOR_GROUPS(PER_GROUP##_LAT)
 #endif
+/* PER_GROUP##_SKIP: at the top of each block of the row lattice, the image
+ * kernels' skip of a block whose pixels all lie outside the image
+ * (lattice.cl BLOCK_SKIP: stored as the constant border); the maps kernel
+ * computes every position */
+#if defined(LAT_BLOCK_OUT_DECL) && defined(SAMPLER_OUTSIDE_TEST)
+#define BLOCKS_SKIPPED 1
+#define SKIP_OUTSIDE_BLOCK                                                                   \
+    LAT_BLOCK_OUT_DECL                                                                       \
+    if (border == 0 && block_out_) {                                                         \
+        for (int r_ = 0; r_ < LATTICE_ROWS; ++r_) {                                          \
+            const int v = vt + r_ < H ? vt + r_ : H - 1;                                     \
+            for (int k_ = 0; k_ < PPW; k_ += VW)                                             \
+                store_border(dst, W, v, ub + k_, border_value);                              \
+        }                                                                                    \
+    } else
+#else
+#define SKIP_OUTSIDE_BLOCK
+#endif
+#define SAMPLE_CW_SKIP SKIP_OUTSIDE_BLOCK
+#define SAMPLE_PAIRS_SKIP SKIP_OUTSIDE_BLOCK
+#define STORE_CW_SKIP
 #ifdef LATTICE
 #define LAT_GROUP(g, PER_GROUP)                                                              \
     {                                                                                        \
@@ -323,6 +345,12 @@ __kernel void maps(__global float *restrict map_x, __global float *restrict map_
 #define FEATURE_GATHER 0
 #endif
 
+#ifdef BLOCKS_SKIPPED
+#define FEATURE_BLOCK_SKIP 262144
+#else
+#define FEATURE_BLOCK_SKIP 0
+#endif
+
 __kernel void features(__global int *out)
 {
     out[0] = FEATURE_ROW_WINDOWS | FEATURE_WIDE_SAMPLER | FEATURE_WIDE_COORDS | FEATURE_FAST_RECIP |
@@ -330,5 +358,5 @@ __kernel void features(__global int *out)
              FEATURE_GAIN_LATTICE | FEATURE_FLOOR_PS |
              FEATURE_INTERIOR_ROUND | FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS |
              FEATURE_LATTICE_DENSE | FEATURE_GROUP_PAIRS | FEATURE_LATTICE_QUAD |
-             FEATURE_PREFETCH | FEATURE_GATHER;
+             FEATURE_PREFETCH | FEATURE_GATHER | FEATURE_BLOCK_SKIP;
 }

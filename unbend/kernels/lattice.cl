@@ -267,3 +267,90 @@
     const cf lx##n = lxt##n + tr * (lxb##n - lxt##n), ly##n = lyt##n + tr * (lyb##n - lyt##n);
 #endif
 #endif
+
+/* -DBLOCK_SKIP (with the row lattice, LATTICE_2D, and a sampler whose taps are
+ * those of the bilinear or nearest one, with the constant border): a block's
+ * LATTICE_ROWS x 64 pixels whose source positions all lie outside the image on
+ * one side take the border value without their positions.  A wide lens framed
+ * to fit leaves about a third of its frame's blocks outside the source (the
+ * suite's wide and Kannala-Brandt lenses and a real 122-degree lens, 640x480:
+ * 25-31 %), whose groups otherwise compute every position and test it first.
+ * The bound, in the kernel's own arithmetic: a pixel's lattice value is the
+ * blend of the block's top and bottom lattice rows (weight tr), less
+ * tr (1 - tr) / 2 times the curvature across rows Q (LATTICE_QUAD), then
+ * interpolated along the row between two points, plus LAT_C (|LAT_C| <= 1/8)
+ * times the row's second difference S; the pixel position and the framing are
+ * affine in the column and the row.  So every position is a convex
+ * combination of the block's top and bottom lattice positions, within
+ * |Q| / 8 across and |S| / 8 along the row, where |S| <= max(|S_top|, |S_bottom|)
+ * + max |Q| / 2.  With every |S_top|, |S_bottom| and |Q| under 4 px the two
+ * corrections stay under 1.25 px; the block is out where every lattice
+ * position of both rows lies left of -4 (or right of W + 3, above -4, below
+ * H + 3): 2.75 px beyond a tap's reach (x < -1, x >= W), the rest for the
+ * float32 rounding of the interpolation, where every lattice position lies
+ * within 1e6 px (else the block is not skipped; NaN positions never are).
+ * LAT_BLOCK_OUT_DECL declares block_out_ at the top of a block (entry.cl).
+ * The engine builds it where its own maps show such blocks. */
+#if defined(LATTICE_2D) && defined(BLOCK_SKIP)
+#ifdef NEWTON_MODEL
+/* pixel offsets (bx, by) of lattice values (dx, dy) at chunk n of the row whose ay is AY */
+#define LAT_PIX(n, AY, dx, dy, bx, by)                                                     \
+    offsets((float)(ub - CXI) + (LAT_POS##n - CXF), (AY), (dx), (dy), &(bx), &(by));
+#define LAT_LEN LEN
+#define LAT_AYT ayt_
+#define LAT_AYB ayb_
+#define LAT_AY_DECL const float ayt_ = (float)(vtc - CYI) - CYF, ayb_ = (float)(vb - CYI) - CYF;
+#else
+#define LAT_PIX(n, AY, dx, dy, bx, by) bx = (dx); by = (dy);
+#define LAT_LEN 1.0f
+#define LAT_AY_DECL
+#endif
+#if CW == 16
+#define LAT_ALL(m) ALL_LANES((m).lo & (m).hi)
+#else
+#define LAT_ALL(m) ALL_LANES(m)
+#endif
+/* the lanes of chunk n whose positions in row ROW (ay AY, values LX LY) are out, per side */
+#define LAT_OUT_ROW(n, ROW, AY, LX, LY)                                                    \
+    {                                                                                      \
+        cf bx_, by_;                                                                       \
+        LAT_PIX(n, AY, LX, LY, bx_, by_)                                                   \
+        const cf X_ = ((float)ub + LAT_POS##n) + bx_, Y_ = (float)(ROW) + by_;             \
+        const ci ok_ = (fabs(X_) < 1e6f) & (fabs(Y_) < 1e6f);                              \
+        l_ &= ok_ & (X_ < -4.0f);                                                          \
+        r_ &= ok_ & (X_ > (float)W + 3.0f);                                                \
+        t_ &= ok_ & (Y_ < -4.0f);                                                          \
+        bo_ &= ok_ & (Y_ > (float)H + 3.0f);                                                \
+    }
+#ifdef LATTICE_QUAD
+/* |S| of the block's two lattice rows and |Q| under 4 px, every lane */
+#define LAT_SMALL(q) (fabs(q) < 4.0f / LAT_LEN)
+#define LAT_OUT_CURV(n) sm_ &= LAT_SMALL(sxr##n) & LAT_SMALL(syr##n);
+#define LAT_OUT_SQ(L, n) sm_ &= LAT_SMALL(L##q##n);
+#define LAT_OUT_S(n) LAT_OUT_SQ(lxt, n) LAT_OUT_SQ(lyt, n) LAT_OUT_SQ(lxb, n) LAT_OUT_SQ(lyb, n)
+#define LAT_OUT_QUAD                                                                       \
+    {                                                                                      \
+        LAT_QUAD_ROW(lxt) LAT_QUAD_ROW(lyt) LAT_QUAD_ROW(lxb) LAT_QUAD_ROW(lyb)            \
+        LAT_CHUNKS(LAT_OUT_CURV) LAT_CHUNKS(LAT_OUT_S)                                     \
+    }
+#else
+#define LAT_OUT_QUAD
+#endif
+#define LAT_OUT_BLOCK(n)                                                                   \
+    LAT_OUT_ROW(n, vtc, LAT_AYT, lxt##n, lyt##n)                                           \
+    LAT_OUT_ROW(n, vb, LAT_AYB, lxb##n, lyb##n)
+/* the first chunk of the top row first: most blocks inside fail there */
+#define LAT_BLOCK_OUT_DECL                                                                 \
+    int block_out_ = 0;                                                                    \
+    {                                                                                      \
+        LAT_AY_DECL                                                                        \
+        ci l_ = (ci)(-1), r_ = (ci)(-1), t_ = (ci)(-1), bo_ = (ci)(-1), sm_ = (ci)(-1);    \
+        LAT_OUT_ROW(0, vtc, LAT_AYT, lxt0, lyt0)                                           \
+        if (LAT_ALL(l_ | r_ | t_ | bo_)) {                                                 \
+            LAT_CHUNKS(LAT_OUT_BLOCK)                                                      \
+            LAT_OUT_QUAD                                                                   \
+            block_out_ = LAT_ALL(sm_) &                                                    \
+                         (LAT_ALL(l_) | LAT_ALL(r_) | LAT_ALL(t_) | LAT_ALL(bo_));         \
+        }                                                                                  \
+    }
+#endif

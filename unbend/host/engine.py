@@ -392,7 +392,7 @@ PAIRS_MIN_WINDOW_SHARE = 0.5
 #: their positions where the image program is built with -DBLOCK_SKIP (kernels/lattice.cl).
 #: Measured (kernel, same process, against the same engine without it; every output
 #: identical): framed to fit, where a quarter to a third of the blocks are out (the suite's
-#: wide and Kannala-Brandt lenses, a real 122-degree lens), 1.01-1.14x; framed `same`,
+#: wide and Kannala-Brandt lenses, a real 122-degree lens), 1.03-1.16x; framed `same`,
 #: where none is, 0.98-1.02x.  Engines whose own maps show at least this share of such
 #: blocks build it (docs/performance-lenses.md).
 BLOCK_SKIP_MIN_SHARE = 0.05

@@ -310,13 +310,15 @@
 #else
 #define LAT_ALL(m) ALL_LANES(m)
 #endif
+/* the lanes of q within (-m, m): false for NaN (no fabs(): a call on PoCL 3.0) */
+#define LAT_WITHIN(q, m) (((q) < (m)) & ((q) > -(m)))
 /* the lanes of chunk n whose positions in row ROW (ay AY, values LX LY) are out, per side */
 #define LAT_OUT_ROW(n, ROW, AY, LX, LY)                                                    \
     {                                                                                      \
         cf bx_, by_;                                                                       \
         LAT_PIX(n, AY, LX, LY, bx_, by_)                                                   \
         const cf X_ = ((float)ub + LAT_POS##n) + bx_, Y_ = (float)(ROW) + by_;             \
-        const ci ok_ = (fabs(X_) < 1e6f) & (fabs(Y_) < 1e6f);                              \
+        const ci ok_ = LAT_WITHIN(X_, 1e6f) & LAT_WITHIN(Y_, 1e6f);                        \
         l_ &= ok_ & (X_ < -4.0f);                                                          \
         r_ &= ok_ & (X_ > (float)W + 3.0f);                                                \
         t_ &= ok_ & (Y_ < -4.0f);                                                          \
@@ -324,7 +326,7 @@
     }
 #ifdef LATTICE_QUAD
 /* |S| of the block's two lattice rows and |Q| under 4 px, every lane */
-#define LAT_SMALL(q) (fabs(q) < 4.0f / LAT_LEN)
+#define LAT_SMALL(q) LAT_WITHIN(q, 4.0f / LAT_LEN)
 #define LAT_OUT_CURV(n) sm_ &= LAT_SMALL(sxr##n) & LAT_SMALL(syr##n);
 #define LAT_OUT_SQ(L, n) sm_ &= LAT_SMALL(L##q##n);
 #define LAT_OUT_S(n) LAT_OUT_SQ(lxt, n) LAT_OUT_SQ(lyt, n) LAT_OUT_SQ(lxb, n) LAT_OUT_SQ(lyb, n)

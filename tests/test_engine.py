@@ -1176,6 +1176,32 @@ def test_block_skip_changes_no_byte(device, monkeypatch, lens, channels, dtype, 
     assert "block_skip" not in rep.features and rep.block_skip_share is None
 
 
+def test_block_skip_is_left_out_where_the_maps_do_not_fit(device, monkeypatch):
+    """Measuring the block skip's share takes the engine's maps (two float32
+    frames); where the device refuses them the engine builds without the skip and
+    corrects as before."""
+    from unbend.errors import OpenCLError
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    cal = suite_calibration("wide", (384, 160))
+    kw = dict(channels=3, dtype=np.uint8, framing="fit", device=device)
+    plain = Undistorter(cal, **kw)
+    if "lattice_rows" not in plain.features:
+        pytest.skip("the row lattice is for CPU devices (64 pixels per work item)")
+
+    assert "block_skip" in plain.features
+
+    def refused(self):
+        raise OpenCLError("refused (test)")
+
+    monkeypatch.setattr(Undistorter, "_build_maps", refused)
+    u = Undistorter(cal, **kw)
+    assert u.block_skip_share is None and "block_skip" not in u.features
+    monkeypatch.undo()
+    img = textured((160, 384, 3), np.uint8, seed=41)
+    assert np.array_equal(u(img), plain(img))
+
+
 def test_outside_block_share_counts_the_kernels_blocks():
     """outside_block_share: blocks of R rows from every multiple of R by the 64
     columns of a work item (the last item's from the right edge), out on one side

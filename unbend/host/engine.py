@@ -830,7 +830,14 @@ class Undistorter:
         if (self.border != "constant" or self.interpolation not in ("bilinear", "nearest")
                 or rows < 2 or "lattice_rows" not in self._maps_features()):
             return []
-        self.block_skip_share = outside_block_share(*self._build_maps(), rows)
+        try:
+            maps = self._build_maps()
+        except (OpenCLError, MemoryError) as e:
+            # the maps take two float32 frames, more than a uint8 image's own buffers:
+            # where the device cannot hold them the engine builds without the skip
+            log.debug("block skip not measured (%s): built without it", e)
+            return []
+        self.block_skip_share = outside_block_share(*maps, rows)
         return ["-DBLOCK_SKIP=1"] if self.block_skip_share >= BLOCK_SKIP_MIN_SHARE else []
 
     def _maps_features(self) -> list:

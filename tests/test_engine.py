@@ -1022,7 +1022,7 @@ def test_group_pairs_only_where_most_groups_fit_a_window(device):
     assert "group_pairs" not in fit.features
     assert fit.window_share == engine_mod.window_share(*fit.maps()) == fit.info()["window_share"]
     paired = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", refine=1, device=device)
-    paired._pair_options = lambda: []
+    paired._pair_options = lambda maps: []
     paired._build_image_kernel()
     assert "group_pairs" in paired.features
     img = np.random.default_rng(31).integers(0, 256, (size[1], size[0]), dtype=np.uint8)

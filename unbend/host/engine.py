@@ -39,6 +39,7 @@ sampler is the same.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import threading
 
@@ -757,7 +758,6 @@ class Undistorter:
         #: (outside_block_share), where measured; -DBLOCK_SKIP where it is at least
         #: BLOCK_SKIP_MIN_SHARE
         self.block_skip_share = None
-        self._maps_cache = None
         if self.opencv is not None:
             self.refine = 0
             if plan.refine == "auto":
@@ -781,9 +781,9 @@ class Undistorter:
     def _build_image_kernel(self) -> None:
         """The undistort program and kernel for ``self.plan``'s format."""
         w, h = self.size
-        self._maps_cache = None
-        self._image_options = self._pair_options() + self._skip_options()
-        self._maps_cache = None
+        # the engine's own maps, run once for both choices and only where one needs them
+        maps = functools.lru_cache(maxsize=None)(self._build_maps)
+        self._image_options = self._pair_options(maps) + self._skip_options(maps)
         self._program = self._build(self.refine)
         knl = self._cl.Kernel(self._program, self.plan.kernel_name)
         # the scalar arguments once; _set_args sets the two frame buffers per call
@@ -796,10 +796,10 @@ class Undistorter:
         # its launch size, once (the build options are fixed by now)
         self._image_launch = self._launch_size()
 
-    def _pair_options(self) -> list:
+    def _pair_options(self, maps) -> list:
         """["-DNO_GROUP_PAIRS=1"] for a one-channel bilinear engine on the x86
         add-ons whose frame has fewer than PAIRS_MIN_WINDOW_SHARE of its interior
-        groups in a row window (measured on the engine's own maps), else []."""
+        groups in a row window (measured on the engine's own maps, ``maps()``), else []."""
         self.window_share = None
         if not (self.addons and self.vector_width == 8 and self.plan.channels == 1
                 and self.interpolation == "bilinear"):
@@ -811,33 +811,31 @@ class Undistorter:
         if "group_pairs" not in self._maps_features():
             return []
         # a build: under _fix_format's lock, or in the constructor
-        self.window_share = window_share(*self._build_maps())
+        self.window_share = window_share(*maps())
         return ["-DNO_GROUP_PAIRS=1"] if self.window_share < PAIRS_MIN_WINDOW_SHARE else []
 
     def _build_maps(self):
-        """The engine's own maps, once per image build (a build: under _fix_format's
-        lock, or in the constructor)."""
-        if self._maps_cache is None:
-            self._maps_cache = self._run_maps(self._maps_knl, lock=False)
-        return self._maps_cache
+        """The engine's own maps, during an image build (under _fix_format's lock, or
+        in the constructor)."""
+        return self._run_maps(self._maps_knl, lock=False)
 
-    def _skip_options(self) -> list:
+    def _skip_options(self, maps) -> list:
         """["-DBLOCK_SKIP=1"] for an engine on the row lattice with the constant border
         and the bilinear or nearest sampler, whose own maps show at least
-        BLOCK_SKIP_MIN_SHARE of the lattice blocks outside the image, else []."""
+        BLOCK_SKIP_MIN_SHARE of the lattice blocks outside the image (``maps()``), else []."""
         self.block_skip_share = None
         rows = int(self._defines().get("LATTICE_ROWS", 1))
         if (self.border != "constant" or self.interpolation not in ("bilinear", "nearest")
                 or rows < 2 or "lattice_rows" not in self._maps_features()):
             return []
         try:
-            maps = self._build_maps()
+            mx, my = maps()
         except (OpenCLError, MemoryError) as e:
             # the maps take two float32 frames, more than a uint8 image's own buffers:
             # where the device cannot hold them the engine builds without the skip
             log.debug("block skip not measured (%s): built without it", e)
             return []
-        self.block_skip_share = outside_block_share(*maps, rows)
+        self.block_skip_share = outside_block_share(mx, my, rows)
         return ["-DBLOCK_SKIP=1"] if self.block_skip_share >= BLOCK_SKIP_MIN_SHARE else []
 
     def _maps_features(self) -> list:

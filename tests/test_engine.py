@@ -1356,7 +1356,7 @@ def test_newton_lattice_matches_per_pixel_newton(device, monkeypatch):
 
 
 def _twin_positions(u: Undistorter, refine: int, rows: int = 1, points: int = 16,
-                    quad: bool = False):
+                    quad: bool = False, kinks=()):
     """reference.lattice_maps of the float64 closed form + ``refine`` Newton steps."""
     from unbend.calib.reference import lattice_maps
 
@@ -1368,7 +1368,7 @@ def _twin_positions(u: Undistorter, refine: int, rows: int = 1, points: int = 16
         return refine_newton(u.forward, px, py, x, y, refine)
 
     return lattice_maps(source_at, u.size, u.pixels_per_item, points=points, rows=rows,
-                        quad=quad)
+                        quad=quad, kinks=kinks)
 
 
 # every layout on the bench lens; on the two-step gain lens and the fisheye, the layouts
@@ -1437,6 +1437,118 @@ def test_full_lattice_matches_its_float64_twin(device, monkeypatch, lens, rows, 
     assert u.mapping_error["max_px"] <= 0.01
 
 
+
+def _exact_error(u: Undistorter, mx, my):
+    """Per-pixel distance (px) of maps from the exact float64 inverse (NaN where there is none)."""
+    rx, ry, ok = engine_mod._reference(u.forward, u.inverse, u.size, u.scale, 1)
+    return np.where(ok, np.hypot(mx - rx, my - ry), np.nan)
+
+
+@pytest.mark.parametrize("lens, mask", [("wide-zero-order", 1), ("wide-zero-order", 3),
+                                        ("wide-first-order", 2)])
+def test_kink_blocks_match_their_float64_twin(device, monkeypatch, lens, mask):
+    """-DKINK_RAYS (kernels/lattice.cl): on the row lattice, the blocks whose lattice
+    points straddle the ray where a zero- or first-order gain bends the positions
+    (the forward model's: mask 1, the closed-form inverse's: 2) take each pixel's own
+    position.  The kernel's maps equal the float64 twin
+    (reference.lattice_maps(kinks=...) with the engine's rays) within float32
+    rounding, and the twin's kink blocks (reference.kink_blocks) are what makes them
+    differ from the lattice's there, by more than that rounding; its outputs are
+    within 1 LSB of the float64 bilinear at the twin's positions; and its worst-case
+    error against the exact inverse, over every pixel of the frame, is below the
+    lattice's without the kink blocks, which all lie along the ray (16-point
+    quadratic lattice on every 4th row, framed to fit, 4 Newton steps)."""
+    from unbend.calib.reference import kink_blocks
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    size = (640, 256)
+    cal = suite_calibration(lens, size)
+    layout = list(engine_mod.QUAD16_LATTICE_2D_OPTIONS)
+    rows = int(engine_mod.LATTICE_ROWS) * int(engine_mod.LATTICE_BLOCKS)
+
+    def built(extra):
+        real = engine_mod.get_program
+        with monkeypatch.context() as m:
+            m.setattr(engine_mod, "get_program", lambda ctx, src, opts=(): real(
+                ctx, src, list(opts) + layout + extra))
+            m.setattr(Undistorter, "_rows_per_item", lambda self: rows)
+            u = Undistorter(cal, framing="fit", refine=steps, device=device)
+            u(textured((size[1], size[0]), np.uint8))      # builds the image kernel here
+        u._rows_per_item = lambda: rows
+        return u
+
+    steps = 4           # the closed form's own error, large at the frame's edges, falls away
+    kinked = built([f"-DKINK_RAYS={mask}"])
+    if "lattice_rows" not in kinked.features:
+        pytest.skip("the row lattice is for CPU devices (64 pixels per work item)")
+    require_feature(kinked, "kink_exact")
+    plain = built([])
+    assert "kink_exact" not in plain.features
+    rays = kinked._kink_rays(mask)
+    assert len(rays) == bin(mask).count("1")
+    tx, ty = _twin_positions(kinked, steps, 4, 16, True, kinks=rays)
+    lx, ly = _twin_positions(kinked, steps, 4, 16, True)
+    mx, my = kinked.maps()
+    _close_maps((mx, my), (tx, ty), 2e-4)
+    _close_maps(plain.maps(), (lx, ly), 2e-4)
+    blocks = kink_blocks(lambda qx, qy: _twin_source(kinked, steps, qx, qy), size, rays, 4,
+                         quad=True)
+    assert 0 < blocks.mean() < 0.5, blocks.mean()
+    per_pixel = np.repeat(np.repeat(blocks, 4, axis=0)[:size[1]], 64, axis=1)[:, :size[0]]
+    moved = np.hypot(tx - lx, ty - ly)
+    assert moved[~per_pixel].max() == 0.0
+    assert moved[per_pixel].max() > 1e-3, moved[per_pixel].max()
+    img = textured((size[1], size[0]), np.uint8, seed=8)
+    ref = to_dtype(remap_bilinear(img, tx, ty, kinked.border, kinked.border_value), np.uint8)
+    assert np.abs(kinked(img).astype(int) - ref.astype(int)).max() <= 1
+    # on the kink blocks the error is that of the closed form and the steps at the pixel
+    # (the kernel without the lattice), below the lattice's there
+    ek, ep = _exact_error(kinked, mx, my), _exact_error(plain, *plain.maps())
+    assert np.nanmax(ek[per_pixel]) < 0.1 * np.nanmax(ep[per_pixel])
+    # the lattice alone is worst on a kink block; with them the frame's worst case falls
+    worst = np.unravel_index(np.nanargmax(ep), ep.shape)
+    assert per_pixel[worst], worst
+    assert np.nanmax(ek) < np.nanmax(ep), (np.nanmax(ek), np.nanmax(ep))
+
+
+def _twin_source(u: Undistorter, refine: int, qx, qy):
+    c, s = u.forward.centre, u.scale
+    px, py = c[0] + (qx - c[0]) / s, c[1] + (qy - c[1]) / s
+    x, y = u.inverse.apply(px, py)
+    return refine_newton(u.forward, px, py, x, y, refine)
+
+
+def test_auto_rescues_a_row_lattice_the_kink_holds_back(device, monkeypatch):
+    """refine='auto' on the wide lens with the zero-order gain framed to fit: the
+    16-point quadratic lattice on every 4th row misses the tolerance only along the
+    gain's kink, and with the kink blocks (-DKINK_RAYS) it takes that layout instead
+    of a costlier one, with no more Newton steps and a smaller worst-case error than
+    it takes without them (KINK_MAX_SHARE below zero: no rescue); the reported error
+    is the kernel's as built.  Lenses without a kinked gain take no kink blocks."""
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    size = (640, 480)
+    cal = suite_calibration("wide-zero-order", size)
+    monkeypatch.setattr(engine_mod, "_auto_cache", {})
+    u = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=device)
+    if "lattice_rows" not in u.features:
+        pytest.skip("the row lattice is for CPU devices (64 pixels per work item)")
+    require_feature(u, "kink_exact")
+    assert tuple(o for o in u._extra_options if "KINK" not in o) == \
+        engine_mod.QUAD16_LATTICE_2D_OPTIONS, u._extra_options
+    assert u.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
+    assert u.mapping_error == u._measure(u._maps_program, u.refine)
+    monkeypatch.setattr(engine_mod, "_auto_cache", {})
+    monkeypatch.setattr(engine_mod, "KINK_MAX_SHARE", -1.0)
+    plain = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=device)
+    assert "kink_exact" not in plain.features
+    assert tuple(plain._extra_options) != tuple(u._extra_options)
+    assert u.refine <= plain.refine
+    assert u.mapping_error["max_px"] < plain.mapping_error["max_px"]
+    monkeypatch.undo()
+    conic = Undistorter(suite_calibration("wide-conic", size), channels=1, dtype=np.uint8,
+                        framing="fit", device=device)
+    assert "kink_exact" not in conic.features and conic._kink_rays(3) == []
 
 def test_auto_rules_out_candidates_by_their_float64_twin(device, monkeypatch):
     """refine='auto' does not build a candidate whose float64 twin (the same
@@ -1577,6 +1689,26 @@ b = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=dev)
 img = (np.arange(size[0] * size[1]) * 2654435761 % 251).astype(np.uint8).reshape(size[1], size[0])
 out["block skip"] = {"features": a.features, "plain": b.features, "share": a.block_skip_share,
                      "same": bool(np.array_equal(a(img), b(img)))}
+# the kink blocks with 16-lane coordinates: the wide lens with the zero-order gain framed to
+# fit, both rays, against the float64 twin with its kinks
+E.BLOCK_SKIP_MIN_SHARE = 0.05
+kcal = suite_calibration("wide-zero-order", size)
+layout = list(E.QUAD16_LATTICE_2D_OPTIONS) + ["-DKINK_RAYS=3"]
+E.get_program = lambda ctx, src, opts=(): real(ctx, src, list(opts) + ["-DCW=16"] + layout)
+rows = E.LATTICE_ROWS * E.LATTICE_BLOCKS
+Undistorter._rows_per_item = lambda self: rows
+k = Undistorter(kcal, channels=1, dtype=np.uint8, framing="fit", refine=4, device=dev)
+c, s = k.forward.centre, k.scale
+def ksource(qx, qy):
+    px, py = c[0] + (qx - c[0]) / s, c[1] + (qy - c[1]) / s
+    x, y = k.inverse.apply(px, py)
+    return refine_newton(k.forward, px, py, x, y, 4)
+tx, ty = lattice_maps(ksource, size, rows=4, quad=True, kinks=k._kink_rays(3))
+lx, ly = lattice_maps(ksource, size, rows=4, quad=True)
+mx, my = k.maps()
+out["kink"] = {"features": k.features,
+               "maps": float(max(np.abs(mx - tx).max(), np.abs(my - ty).max())),
+               "moved": float(np.hypot(tx - lx, ty - ly).max())}
 print(json.dumps(out))
 """
 
@@ -1591,7 +1723,8 @@ def test_quad_lattice_with_16_lane_coordinates_matches_its_twin(device):
     takes), and its uint8 outputs are within 1 LSB of the
     float64 bilinear at the twin's positions; without group pairs there, no
     window share is measured (an extra maps run per build); the block skip (the wide
-    lens framed to fit) gives the bytes of the kernel without it.  Skips where the runtime cannot
+    lens framed to fit) gives the bytes of the kernel without it; the kink blocks (the
+    wide lens with the zero-order gain framed to fit, -DKINK_RAYS=3) equal their twin.  Skips where the runtime cannot
     run 16-lane coordinates there (a crash of that process)."""
     import json
     import subprocess
@@ -1603,6 +1736,7 @@ def test_quad_lattice_with_16_lane_coordinates_matches_its_twin(device):
     assert p.returncode == 0, p.stderr[-3000:]
     r = json.loads(p.stdout.strip().splitlines()[-1])
     skip = r.pop("block skip", None)
+    kink = r.pop("kink", None)
     for lens, res in r.items():
         if "skip" in res:
             pytest.skip(res["skip"])
@@ -1614,6 +1748,11 @@ def test_quad_lattice_with_16_lane_coordinates_matches_its_twin(device):
     # the block skip (wide lens framed to fit): built where the blocks are out, same bytes
     assert {"wide_coords", "lattice_rows", "block_skip"} <= set(skip["features"]), skip
     assert "block_skip" not in skip["plain"] and skip["share"] >= 0.05 and skip["same"], skip
+    # the kink blocks (zero-order gain, both rays): the twin with its kinks, within rounding
+    # (4 steps, positions up to 1030 px: 2.6e-4 px, off the kink blocks and the same with 8
+    # lanes), where they move positions by far more than that
+    assert {"wide_coords", "lattice_rows", "lattice_quad", "kink_exact"} <= set(kink["features"]), kink
+    assert kink["maps"] <= 3e-4 and kink["moved"] > 3e-3, kink
 
 
 def test_auto_refine_takes_the_full_lattice_where_it_is_within_tolerance(device):

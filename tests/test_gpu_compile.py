@@ -167,7 +167,7 @@ _PROBE = """
     FEATURE_WIDE_COORDS | FEATURE_FAST_RECIP | FEATURE_LATTICE | FEATURE_ROW_POLY | \
     FEATURE_NEWTON_WRITTEN_OUT | FEATURE_FLOOR_PS | FEATURE_INTERIOR_ROUND | \
     FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS | FEATURE_LATTICE_DENSE | FEATURE_GROUP_PAIRS | \
-    FEATURE_LATTICE_QUAD | FEATURE_BLOCK_SKIP))
+    FEATURE_LATTICE_QUAD | FEATURE_BLOCK_SKIP | FEATURE_KINK_EXACT))
 """
 
 _index = None
@@ -277,7 +277,8 @@ def test_x86_addons_compile_for_each_level(level):
 def test_coordinate_lattices_compile_for_each_level(level):
     """The full and two-dimensional coordinate lattices (-DLATTICE_FULL,
     -DLATTICE_ROWS, -DLATTICE_POINTS: refine='auto''s candidates; PPW 64; the grey ones
-    with the block skip, -DBLOCK_SKIP) for every model shape, uint8 grey and RGBA, for
+    with the block skip, -DBLOCK_SKIP, and the kink blocks, -DKINK_RAYS=3, which the
+    zero- and first-order gains take) for every model shape, uint8 grey and RGBA, for
     AVX2 (CW 8) and AVX-512 (CW 16, which this machine may not have): no
     errors, and the features kernel reports the lattice the options ask for."""
     target = ["-target", "x86_64-unknown-linux-gnu", f"-march={level}", "-cl-std=CL1.2"]
@@ -291,8 +292,9 @@ def test_coordinate_lattices_compile_for_each_level(level):
             for ch in (1, 4):
                 key = f"{label} r{refine} c{ch} {' '.join(extra)}"
                 opts = base.with_format(ch, np.dtype(np.uint8)).build_options(refine, vw, ppw)
-                # the block skip on the grey builds (the engine adds it where blocks are out)
-                skip = ["-DBLOCK_SKIP=1"] if ch == 1 else []
+                # the block skip and the kink blocks (both rays) on the grey builds (the
+                # engine adds them where blocks are out, where a kink holds a layout back)
+                skip = ["-DBLOCK_SKIP=1", "-DKINK_RAYS=3"] if ch == 1 else []
                 errors, features = compile_check(src, target, opts + list(extra) + skip)
                 if errors:
                     bad[key] = errors[:3]
@@ -306,4 +308,7 @@ def test_coordinate_lattices_compile_for_each_level(level):
                     key, features)
                 assert ("block_skip" in features) == bool(skip and "lattice_rows" in features), (
                     key, features)
+                kinked = "zero-order" in label or "first-order" in label
+                assert ("kink_exact" in features) == bool(
+                    skip and kinked and "lattice_rows" in features), (key, features)
     assert not bad, f"{len(bad)} lattice variants fail to compile for {level}: {bad}"

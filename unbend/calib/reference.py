@@ -203,8 +203,13 @@ def output_positions(size, centre, scale: float = 1.0):
     return np.broadcast_to(px[None, :], (h, w)), np.broadcast_to(py[:, None], (h, w))
 
 
+#: lattice_maps' kinks: a block is taken per pixel where its lattice points lie within
+#: this many pixels of the ray's line on both sides (kernels/lattice.cl KINK_M)
+KINK_MARGIN_PX = 2.0
+
+
 def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int = 1,
-                 quad: bool = False, out_rows=None):
+                 quad: bool = False, out_rows=None, kinks=()):
     """Float64 twin of the kernel's full lattice (``kernels/lattice.cl`` with
     ``-DLATTICE_FULL``): source positions computed at ``points`` lattice
     points of every work item's ``pixels``-pixel row segment and interpolated
@@ -236,6 +241,14 @@ def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int 
     with ``out_rows`` (output row indices) only those rows, shape
     ``(len(out_rows), W)``, the same values as those rows of the whole maps
     (only the lattice rows they need are computed).
+    With ``kinks`` (``rows`` > 1: the kernel's kink blocks, ``kernels/lattice.cl``
+    LAT_KINK_DECL), each a function ``(qx, qy, sx, sy) -> (cross, dot)`` of output
+    positions and their lattice source positions giving, in pixels, the signed
+    distance of a point from the line of a ray along which the mapping bends and its
+    distance along the ray: a block (rows ``vt .. vt + R - 1`` of one work item)
+    whose lattice points (rows ``vt``, ``vb`` and with ``quad`` ``vp``, ``vn``) lie
+    within KINK_MARGIN_PX of the line on both sides, one of them at most that far
+    behind the origin, takes ``source_at`` at each of its pixels instead.
     """
     w, h = int(size[0]), int(size[1])
     if w < pixels:
@@ -260,8 +273,13 @@ def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int 
         lrows = np.unique(np.concatenate([vt, vb] + ([vp, vn] if quad else []))).astype(np.float64)
     else:
         lrows = sel.astype(np.float64)
-    lx, ly = source_at(np.broadcast_to(qx[None, :], (lrows.size, qx.size)),
-                       np.broadcast_to(lrows[:, None], (lrows.size, qx.size)))
+    lqx = np.broadcast_to(qx[None, :], (lrows.size, qx.size))
+    lqy = np.broadcast_to(lrows[:, None], (lrows.size, qx.size))
+    lx, ly = source_at(lqx, lqy)
+    kinked = None
+    if rows > 1 and kinks:
+        kinked = _kinked(kinks, lrows, lqx, lqy, lx, ly, [vt, vb] + ([vp, vn] if quad else []),
+                         starts.size, points)
     if rows > 1:
         at = {int(r): i for i, r in enumerate(lrows)}
         it = np.array([at[int(r)] for r in vt])
@@ -309,9 +327,56 @@ def lattice_maps(source_at, size, pixels: int = 64, points: int = 16, rows: int 
         if quad:
             ox = ox + c * sx[:, i, sa]
             oy = oy + c * sy[:, i, sa]
+        if kinked is not None and kinked[:, i].any():
+            kr = np.nonzero(kinked[:, i])[0]
+            ex, ey = source_at(np.broadcast_to(np.arange(ub, ub + pixels, dtype=np.float64),
+                                               (kr.size, pixels)),
+                               np.broadcast_to(sel[kr].astype(np.float64)[:, None],
+                                               (kr.size, pixels)))
+            ox[kr], oy[kr] = ex, ey
         mx[:, ub:ub + pixels] = ox
         my[:, ub:ub + pixels] = oy
     return mx, my
+
+
+def _kinked(kinks, lrows, lqx, lqy, lx, ly, used, items: int, points: int) -> np.ndarray:
+    """lattice_maps' kink rule: for each block (one entry of the arrays in ``used``,
+    the lattice rows its interpolation reads) and work item, whether its lattice
+    points lie within KINK_MARGIN_PX of one kink's line on both sides, one of them
+    at most that far behind its origin (NaN never counts)."""
+    m = KINK_MARGIN_PX
+    idx = {int(r): i for i, r in enumerate(lrows)}
+    out = np.zeros((len(used[0]), items), dtype=bool)
+    for kink in kinks:
+        cr, dt = (np.asarray(a, np.float64).reshape(len(lrows), items, points)
+                  for a in kink(lqx, lqy, np.asarray(lx, np.float64), np.asarray(ly, np.float64)))
+        with np.errstate(invalid="ignore"):
+            sides = np.stack([cr > -m, cr < m, dt > -m])
+        at = np.stack([sides[:, [idx[int(r)] for r in rr]] for rr in used])  # used, 3, blocks, items, points
+        out |= at.any(axis=(0, 4)).all(axis=0)
+    return out
+
+
+def kink_blocks(source_at, size, kinks, rows: int, pixels: int = 64, points: int = 16,
+                quad: bool = False) -> np.ndarray:
+    """Which blocks of the row lattice (rows ``R k .. R k + R - 1`` of the work item
+    covering columns ``ub .. ub + pixels - 1``, as lattice_maps takes them) the kink
+    rule of ``lattice_maps(kinks=...)`` takes per pixel: a boolean array, one row per
+    block row and one column per work item.  ``source_at`` as lattice_maps'."""
+    w, h = int(size[0]), int(size[1])
+    starts = np.minimum(np.arange(0, w, pixels), w - pixels)
+    k = np.arange(points, dtype=np.float64) * (pixels - 1) / (points - 1)
+    qx = (starts[:, None] + k[None, :]).ravel()
+    vt = np.arange(0, h, rows)
+    vb = np.minimum(vt + rows, h - 1)
+    used = [vt, vb]
+    if quad:
+        used += [np.where(vt >= rows, vt - rows, 0), np.minimum(vb + rows, h - 1)]
+    lrows = np.unique(np.concatenate(used)).astype(np.float64)
+    lqx = np.broadcast_to(qx[None, :], (lrows.size, qx.size))
+    lqy = np.broadcast_to(lrows[:, None], (lrows.size, qx.size))
+    lx, ly = source_at(lqx, lqy)
+    return _kinked(kinks, lrows, lqx, lqy, lx, ly, used, starts.size, points)
 
 
 def reference_maps(forward: BrownModel, size, scale: float = 1.0, tol: float = 1e-10,

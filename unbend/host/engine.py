@@ -49,7 +49,8 @@ from ..calib.calfile import _spec_name
 from ..calib.fisheye import INVERSE_TERMS, FisheyeInverse, fit_closed_form_inverse
 from ..calib.model import BrownModel
 from ..calib.inverse import fit_inverses, refine_newton
-from ..calib.reference import CHECK_PIXELS, frame_stride, invert, lattice_maps, output_positions
+from ..calib.reference import (CHECK_PIXELS, frame_stride, invert, kink_blocks, lattice_maps,
+                               output_positions)
 from ..errors import CalibrationError, ConvergenceError, ImageError, OpenCLError
 from .cache import get_program
 from .context import import_cl, is_pocl, resolve, shares_host_memory
@@ -397,6 +398,10 @@ PAIRS_MIN_WINDOW_SHARE = 0.5
 #: where none is, 0.98-1.02x.  Engines whose own maps show at least this share of such
 #: blocks build it (docs/performance-lenses.md).
 BLOCK_SKIP_MIN_SHARE = 0.05
+#: refine='auto' rescues a row lattice layout that misses the tolerance only at the kink
+#: of a zero- or first-order gain (kernels/lattice.cl -DKINK_RAYS: the blocks the kink
+#: crosses take every pixel's own position) where at most this share of the blocks do
+KINK_MAX_SHARE = 0.05
 #: the kernel's test: every lattice position of the block's two lattice rows beyond -4 or
 #: W + 3 (H + 3); the host's estimate takes every pixel of the block beyond the same bounds
 BLOCK_SKIP_MARGIN = 4.0
@@ -767,6 +772,8 @@ class Undistorter:
             self.refine, self._mapping_error = self._auto_refine(warn=not higher)
             if higher and self.refine > 0:
                 self._auto_higher_inverse()
+            if self.refine > 0:
+                self._auto_kink_rescue()
             if higher:
                 _warn_missed((self.refine, self._mapping_error))
         else:
@@ -1223,6 +1230,112 @@ class Undistorter:
                     or (floor is not None and twin > tolerance
                         and twin > PRESCREEN_NO_GAIN * floor))
 
+    def _auto_kink_rescue(self) -> None:
+        """refine='auto', after the inverse, the steps and the layout were chosen: a row
+        lattice layout cheaper than the one taken (earlier in LATTICE_CANDIDATES) may
+        miss the tolerance only at the kink of a zero- or first-order gain, where the
+        source positions bend along a ray (kernels/lattice.cl, -DKINK_RAYS: the blocks
+        the ray crosses take every pixel's own position).  The first such layout that,
+        with its kink blocks, meets REFINE_TOLERANCE_PX with no more steps than those
+        taken replaces the choice, where at most KINK_MAX_SHARE of the blocks are
+        kink blocks (_kink_options).  Measured on the suite's wide lens with the
+        zero-order gain framed to fit at 1280x960 (2 Newton steps): the 16-point
+        quadratic lattice on every 4th row instead of every 2nd, 0.0032 px instead of
+        0.0067 px, kernel 1.43x (uint8 grey; docs/performance-lenses.md).  Sets the
+        steps, the build options and the mapping error; leaves them as they were
+        otherwise."""
+        if self.inverse is None or self.pixels_per_item != 64 or self.size[0] % 64 \
+                or not self._kink_rays(3):
+            return
+        chosen = list(self._extra_options)
+        key = ("kink",) + self._auto_key() + (tuple(chosen), self.refine)
+        with _auto_lock:
+            hit = _auto_cache.get(key, False)
+        if hit is False:
+            hit = None
+            cands = list(LATTICE_CANDIDATES)
+            taken = cands.index(tuple(chosen)) if tuple(chosen) in cands else len(cands)
+            for opts in cands[:taken]:
+                for extra in self._kink_options(opts):
+                    self._extra_options = list(opts) + extra
+                    for r in range(self.refine + 1):
+                        if self._rules_out(r, REFINE_TOLERANCE_PX):
+                            continue
+                        err = self._measure(self._build(r, image=False), r)
+                        if err["max_px"] <= REFINE_TOLERANCE_PX:
+                            hit = (r, err, list(self._extra_options))
+                            break
+                    if hit is not None:
+                        break
+                if hit is not None:
+                    break
+            with _auto_lock:
+                _auto_cache[key] = hit
+        if hit is None:
+            self._extra_options = chosen
+            return
+        self.refine, self._mapping_error, self._extra_options = hit[0], dict(hit[1]), list(hit[2])
+
+    def _kink_options(self, opts) -> list:
+        """The kink rescues refine='auto' tries for a row lattice layout ``opts`` that
+        misses the tolerance: ``[["-DKINK_RAYS=M"], ...]`` for the masks of the kinked
+        gains present (the forward's, the inverse's, both: kernels/lattice.cl), each
+        only where at most KINK_MAX_SHARE of the frame's blocks would take every
+        pixel's own position; none for other layouts and models."""
+        macros = dict(o[2:].split("=", 1) for o in opts if o.startswith("-D") and "=" in o)
+        rows = int(macros.get("LATTICE_ROWS", 1))
+        if rows < 2 or self.opencv is not None or not self._kink_rays(3):
+            return []
+        masks = [m for m in (1, 2, 3) if len(self._kink_rays(m)) == bin(m).count("1")]
+        quad = any(o.startswith("-DLATTICE_QUAD") for o in opts)
+        return [[f"-DKINK_RAYS={m}"] for m in masks
+                if self._kink_share(m, rows, quad) <= KINK_MAX_SHARE]
+
+    def _kink_share(self, mask: int, rows: int, quad: bool) -> float:
+        """The share of the row lattice's blocks (``rows`` rows by a 64-pixel work item)
+        that -DKINK_RAYS=``mask`` takes per pixel, from the float64 twin's rule
+        (reference.kink_blocks) at source positions of the closed form and two
+        Newton steps."""
+        c, s = self.forward.centre, self.scale
+
+        def source_at(qx, qy):
+            px, py = c[0] + (qx - c[0]) / s, c[1] + (qy - c[1]) / s
+            x, y = self.inverse.apply(px, py)
+            return refine_newton(self.forward, px, py, x, y, 2)
+        with np.errstate(all="ignore"):
+            return float(kink_blocks(source_at, self.size, self._kink_rays(mask), rows,
+                                     self.pixels_per_item, quad=quad).mean())
+
+    def _kink_rays(self, mask: int = 3) -> list:
+        """The rays along which the kernel's positions bend, as the float64 twin's
+        ``kinks`` (reference.lattice_maps), those of ``mask`` (-DKINK_RAYS): 1, the
+        forward model's zero- or first-order gain, which bends the source positions
+        where their angle about its centre is the gain's alpha; 2, the closed-form
+        inverse's gain, where the undistorted positions' angle about the inverse's
+        centre is its alpha (kernels/lattice.cl LAT_KINK_DECL).  Pixel centres at
+        integer coordinates."""
+        kinked = ("zero-order", "first-order")
+        rays = []
+        c, s = self.forward.centre, self.scale
+
+        def ray(ox, oy, alpha, source: bool):
+            ca, sa = np.cos(alpha), np.sin(alpha)
+
+            def kink(qx, qy, sx, sy):
+                if source:
+                    x, y = sx - ox, sy - oy
+                else:                           # the undistorted position of the output pixel
+                    x, y = c[0] + (qx - c[0]) / s - ox, c[1] + (qy - c[1]) / s - oy
+                return x * sa - y * ca, x * ca + y * sa
+            return kink
+        fg = getattr(self.forward, "gain", None)
+        if mask & 1 and fg is not None and fg.kind in kinked:
+            rays.append(ray(*self.forward.centre, fg.params["alpha"], True))
+        ig = getattr(self.inverse, "gain", None) if isinstance(self.inverse, BrownModel) else None
+        if mask & 2 and ig is not None and ig.kind in kinked:
+            rays.append(ray(*self.inverse.centre, ig.params["alpha"], False))
+        return rays
+
     def _twin_max_error(self, refine: int):
         """Worst-case distance (source pixels) between the float64 twin of the
         kernel that the current extra options and ``refine`` build, and the
@@ -1257,12 +1370,14 @@ class Undistorter:
             if full:
                 if self.size[0] < self.pixels_per_item:
                     return None
+                rows = int(opts.get("LATTICE_ROWS", 1))
+                kinks = (self._kink_rays(int(opts.get("KINK_RAYS", 0)))
+                         if rows > 1 and self.opencv is None else ())
                 # only the output rows checked (and the lattice rows they need)
                 mx, my = lattice_maps(source_at, self.size, self.pixels_per_item,
                                       points=int(opts.get("LATTICE_POINTS", 16)),
-                                      rows=int(opts.get("LATTICE_ROWS", 1)),
-                                      quad=opts.get("LATTICE_QUAD", "0") != "0",
-                                      out_rows=iy * stride)
+                                      rows=rows, quad=opts.get("LATTICE_QUAD", "0") != "0",
+                                      out_rows=iy * stride, kinks=kinks)
                 mx = mx[:, ::stride][:, ix]
                 my = my[:, ::stride][:, ix]
             else:

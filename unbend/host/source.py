@@ -89,6 +89,11 @@ FEATURES = {
                                  "outside the image on one side stored as the constant border "
                                  "without their positions (-DBLOCK_SKIP; the engine builds it "
                                  "where its own maps show such blocks)"),
+    "kink_exact": (524288, None, "the row lattice with a zero- or first-order gain: "
+                                "the blocks whose lattice points straddle the gain's kink "
+                                "(the ray at its angle alpha) take each pixel's own "
+                                "position (-DKINK_RAYS; refine='auto' builds it where the "
+                                "kink alone holds a layout back)"),
 }
 
 

@@ -77,12 +77,15 @@
 #define COORDINATE_GROUPS(PER_GROUP)                                                         \
     LATTICE_DECL2                                                                            \
     for (int b_ = 0;;) {                                                                     \
-        PER_GROUP##_SKIP                                                                     \
-        for (int r_ = 0; r_ < LATTICE_ROWS; ++r_) {                                          \
-            const int v = vt + r_ < H ? vt + r_ : H - 1;                                     \
-            const float tr = vb > vtc ? (float)(v - vtc) / (float)(vb - vtc) : 0.0f;         \
-            LATTICE_ROW_DECL                                                                 \
-            FOR_GROUPS(PER_GROUP##_LAT)                                                      \
+        KINK_BLOCK(PER_GROUP##_EXACT)                                                        \
+        {                                                                                    \
+            PER_GROUP##_SKIP                                                                 \
+            for (int r_ = 0; r_ < LATTICE_ROWS; ++r_) {                                      \
+                const int v = vt + r_ < H ? vt + r_ : H - 1;                                 \
+                const float tr = vb > vtc ? (float)(v - vtc) / (float)(vb - vtc) : 0.0f;     \
+                LATTICE_ROW_DECL                                                             \
+                FOR_GROUPS(PER_GROUP##_LAT)                                                  \
+            }                                                                                \
         }                                                                                    \
         if (++b_ == LATTICE_BLOCKS || vt + LATTICE_ROWS >= H)                                \
             break;                                                                           \
@@ -115,6 +118,31 @@
 #define SKIP_OUTSIDE_BLOCK
 #endif
 #define SAMPLE_CW_SKIP SKIP_OUTSIDE_BLOCK
+/* KINK_BLOCK(PER_GROUP): at the top of each block of the row lattice, a block the
+ * kink of a zero- or first-order gain crosses (lattice.cl LAT_KINK_DECL) takes
+ * every pixel's own position (source_offset), PER_GROUP##_EXACT group by group:
+ * the image kernels sample one group at a time, the maps kernel stores them */
+#ifdef KINK_EXACT
+#define KINK_BLOCK(PER_GROUP)                                                                \
+    LAT_KINK_DECL                                                                            \
+    if (kink_) {                                                                             \
+        for (int r_ = 0; r_ < LATTICE_ROWS; ++r_) {                                          \
+            const int v = vt + r_ < H ? vt + r_ : H - 1;                                     \
+            for (int h_ = 0; h_ < PPW; h_ += CW) {                                           \
+                const int ug = ub + h_;                                                      \
+                const ci u = ug + CLANES;                                                    \
+                cf bx, by;                                                                   \
+                source_offset(u, v, &bx, &by);                                               \
+                PER_GROUP(u, ug, bx, by)                                                     \
+            }                                                                                \
+        }                                                                                    \
+    } else
+#else
+#define KINK_BLOCK(PER_GROUP)
+#endif
+#define SAMPLE_CW_EXACT SAMPLE_CW
+#define SAMPLE_PAIRS_EXACT SAMPLE_CW
+#define STORE_CW_EXACT STORE_CW
 #define SAMPLE_PAIRS_SKIP SKIP_OUTSIDE_BLOCK
 #define STORE_CW_SKIP
 #ifdef LATTICE
@@ -351,6 +379,12 @@ __kernel void maps(__global float *restrict map_x, __global float *restrict map_
 #define FEATURE_BLOCK_SKIP 0
 #endif
 
+#ifdef KINK_EXACT
+#define FEATURE_KINK_EXACT 524288
+#else
+#define FEATURE_KINK_EXACT 0
+#endif
+
 __kernel void features(__global int *out)
 {
     out[0] = FEATURE_ROW_WINDOWS | FEATURE_WIDE_SAMPLER | FEATURE_WIDE_COORDS | FEATURE_FAST_RECIP |
@@ -358,5 +392,6 @@ __kernel void features(__global int *out)
              FEATURE_GAIN_LATTICE | FEATURE_FLOOR_PS |
              FEATURE_INTERIOR_ROUND | FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS |
              FEATURE_LATTICE_DENSE | FEATURE_GROUP_PAIRS | FEATURE_LATTICE_QUAD |
-             FEATURE_PREFETCH | FEATURE_GATHER | FEATURE_BLOCK_SKIP;
+             FEATURE_PREFETCH | FEATURE_GATHER | FEATURE_BLOCK_SKIP |
+             FEATURE_KINK_EXACT;
 }

@@ -356,3 +356,87 @@
         }                                                                                  \
     }
 #endif
+
+/* Kinks (with the row lattice, LATTICE_2D, and a Newton model): the zero- and
+ * first-order gains (models/gain.cl, kinds 2 and 3) are polynomials in the angle
+ * t = theta - alpha wrapped to [0, 2 pi): their value joins up where t wraps, on
+ * the ray at angle alpha from the centre, but their slope does not (zero-order:
+ * -2 pi a one side, 2 pi a the other).  The source positions bend there, and no
+ * interpolation across that ray is smooth: the suite's wide lens with the
+ * zero-order gain, framed to fit at 1280x960 with 2 Newton steps, had 0.013 px
+ * on the 16-point quadratic lattice on every 4th row, every pixel beyond 0.004 px
+ * within 0.6 degrees of the ray (47 of 4800 blocks beyond 0.01 px), and 2.5e-4 px
+ * elsewhere.  So a block whose lattice points (the rows its interpolation reads:
+ * its own two and, with LATTICE_QUAD, the rows either side) lie on both sides of
+ * the forward model's ray (t + d, normalised, about the forward centre), or of
+ * the closed-form inverse's (t, about the inverse's centre), within 2 px, and in
+ * front of the centre, takes each pixel's own position (source_offset: the
+ * closed form and the Newton steps at the pixel, as without the lattice) instead
+ * of the lattice's.  The block's pixels lie within its lattice points' hull, up
+ * to the interpolation's bend.  The maps kernel takes the same positions, so
+ * refine='auto''s measure is that of the kernel as built.  NaN positions never
+ * flag a block.  -DKINK_RAYS=M chooses the rays: 1 the forward model's, 2 the
+ * inverse's, 3 both; without it, the lattice everywhere.  The engine builds it
+ * only to rescue a layout the kink alone holds back (engine._auto_refine).
+ * NumPy twin: reference.lattice_maps(kinks=...). */
+#if defined(LATTICE_2D) && defined(NEWTON_MODEL) && defined(KINK_RAYS)
+#if (KINK_RAYS & 1) && INVERSE_KIND == 0 && defined(FWD_GAIN) && (FWD_GAIN == 2 || FWD_GAIN == 3)
+#define KINK_FWD(PX, PY) KINK_SIDE(PX, PY, FWD_GCA, FWD_GSA, fp_, fn_, ff_)
+#elif (KINK_RAYS & 1) && INVERSE_KIND == 3 && defined(FISH_GAIN) && (FISH_GAIN == 2 || FISH_GAIN == 3)
+#define KINK_FWD(PX, PY) KINK_SIDE(PX, PY, FISH_GCA, FISH_GSA, fp_, fn_, ff_)
+#endif
+#if (KINK_RAYS & 2) && INVERSE_KIND == 0 && defined(INV_GAIN) && (INV_GAIN == 2 || INV_GAIN == 3)
+#define KINK_INV(PX, PY) KINK_SIDE(PX, PY, INV_GCA, INV_GSA, ip_, in_, if_)
+#endif
+#if defined(KINK_FWD) || defined(KINK_INV)
+#define KINK_EXACT 1
+#ifndef KINK_FWD
+#define KINK_FWD(PX, PY)
+#endif
+#ifndef KINK_INV
+#define KINK_INV(PX, PY)
+#endif
+/* the margin, 2 px, in normalised units */
+#define KINK_M (2.0f / LEN)
+#if CW == 16
+#define KINK_ANY(m) (!ALL_LANES((~(m)).lo & (~(m)).hi))
+#else
+#define KINK_ANY(m) (!ALL_LANES(~(m)))
+#endif
+/* the sides of (PX, PY) against the ray at (CA, SA): within the margin of its
+ * line on the positive (pos) or negative (neg) side, in front of the centre (fr) */
+#define KINK_SIDE(PX, PY, CA, SA, pos, neg, fr)                                            \
+    {                                                                                      \
+        const cf cr_ = (PX) * (SA) - (PY) * (CA), dt_ = (PX) * (CA) + (PY) * (SA);         \
+        pos |= cr_ > -KINK_M;                                                              \
+        neg |= cr_ < KINK_M;                                                               \
+        fr |= dt_ > -KINK_M;                                                               \
+    }
+/* lattice chunk n of frame row ROW, values LX LY */
+#define KINK_PT(n, ROW, LX, LY)                                                            \
+    {                                                                                      \
+        const cf tx_ = ((float)(ub - CXI) + (LAT_POS##n - CXF)) * INV_SL;                  \
+        const float ty_ = ((float)((ROW) - CYI) - CYF) * INV_SL;                           \
+        KINK_FWD(tx_ + (LX), ty_ + (LY))                                                   \
+        KINK_INV(tx_ + DCX, (cf)(ty_ + DCY))                                               \
+    }
+#ifdef LATTICE_QUAD
+#define KINK_BLOCK_PTS(n)                                                                  \
+    KINK_PT(n, vtc >= LATTICE_ROWS ? vtc - LATTICE_ROWS : 0, lxp##n, lyp##n)               \
+    KINK_PT(n, vtc, lxt##n, lyt##n)                                                        \
+    KINK_PT(n, vb, lxb##n, lyb##n)                                                         \
+    KINK_PT(n, vb + LATTICE_ROWS <= H - 1 ? vb + LATTICE_ROWS : H - 1, lxn##n, lyn##n)
+#else
+#define KINK_BLOCK_PTS(n) KINK_PT(n, vtc, lxt##n, lyt##n) KINK_PT(n, vb, lxb##n, lyb##n)
+#endif
+/* declares kink_ at the top of a block (entry.cl COORDINATE_GROUPS) */
+#define LAT_KINK_DECL                                                                      \
+    int kink_;                                                                             \
+    {                                                                                      \
+        ci fp_ = (ci)(0), fn_ = (ci)(0), ff_ = (ci)(0), ip_ = (ci)(0), in_ = (ci)(0), if_ = (ci)(0); \
+        LAT_CHUNKS(KINK_BLOCK_PTS)                                                         \
+        kink_ = (KINK_ANY(fp_) & KINK_ANY(fn_) & KINK_ANY(ff_)) |                          \
+                (KINK_ANY(ip_) & KINK_ANY(in_) & KINK_ANY(if_));                           \
+    }
+#endif
+#endif

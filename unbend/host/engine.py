@@ -113,7 +113,9 @@ QUAD16_LATTICE_2D_OPTIONS = FULL_LATTICE_2D_OPTIONS + ("-DLATTICE_QUAD=1",)
 #: ... then on every 2nd row (2 B blocks of 2 rows).  Measured on the wide lens with the
 #: zero-order gain (its angle wraps across rows) framed to fit at 640x480, 2 steps: 0.0127 px
 #: on every 4th row, 9.2e-3 px on every 2nd (RMS 1.5e-4 px), where 32 linear points on every
-#: 2nd row, which it took before, gave 9.2e-3 px (RMS 3.1e-3); kernel 1.16-1.21x
+#: 2nd row, which it took before, gave 9.2e-3 px (RMS 3.1e-3); kernel 1.16-1.21x.  The error on
+#: every 4th row lies along the gain's kink: with the kink blocks (_auto_kink_rescue) that
+#: layout is taken instead where it needs no more steps
 QUAD16_LATTICE_ROWS2_OPTIONS = FULL_LATTICE_OPTIONS + (
     "-DLATTICE_QUAD=1", "-DLATTICE_ROWS=2", f"-DLATTICE_BLOCKS={2 * LATTICE_BLOCKS}")
 #: the lattice layouts refine="auto" tries, cheapest first (model evaluations per

@@ -322,3 +322,69 @@ def test_lattice_maps_out_rows_equal_those_rows_of_the_whole_maps(points, rows, 
     np.testing.assert_array_equal(sy, my[sel])
     with pytest.raises(ValueError, match="out_rows"):
         lattice_maps(source_at, size, out_rows=[size[1]])
+
+
+def test_lattice_maps_kinks_take_the_crossed_blocks_per_pixel():
+    """``kinks``: a mapping that bends along a ray (its slope jumps across it, as the
+    zero- and first-order gains bend the positions where their angle wraps).  The
+    blocks whose lattice points straddle the ray's line within the margin, in front of
+    its origin, take ``source_at`` at every pixel (kink_blocks names them); every other
+    pixel keeps the lattice's value; the worst case of the lattice there falls to the
+    float64 rounding, while elsewhere it stays; the half-line behind the origin flags
+    nothing; and out_rows gives the same rows."""
+    from unbend.calib.reference import KINK_MARGIN_PX, kink_blocks, lattice_maps
+
+    size, origin, alpha, a = (320, 200), (150.3, 97.6), 0.4, 2e-3
+    ca, sa = np.cos(alpha), np.sin(alpha)
+
+    def side(qx, qy, sx, sy):
+        x, y = np.asarray(sx) - origin[0], np.asarray(sy) - origin[1]
+        return x * sa - y * ca, x * ca + y * sa
+
+    def source_at(qx, qy):
+        # a radial displacement with the zero-order gain's shape, a (t^2 - 2 pi t): its
+        # value joins up where t wraps, on the ray at alpha, its slope does not
+        x, y = np.asarray(qx, float) - origin[0], np.asarray(qy, float) - origin[1]
+        t = np.mod(np.arctan2(y, x) - alpha, 2 * np.pi)
+        g = 1.0 + a * (t * t - 2 * np.pi * t)
+        return origin[0] + x * g, origin[1] + y * g
+
+    rows = 4
+    plain = lattice_maps(source_at, size, rows=rows, quad=True)
+    kinked = lattice_maps(source_at, size, rows=rows, quad=True, kinks=[side])
+    blocks = kink_blocks(source_at, size, [side], rows, quad=True)
+    assert blocks.shape == (size[1] // rows, 5) and 0 < blocks.mean() < 0.5
+    per_pixel = np.repeat(np.repeat(blocks, rows, axis=0), 64, axis=1)
+    qx, qy = np.meshgrid(np.arange(size[0], dtype=float), np.arange(size[1], dtype=float))
+    ex, ey = source_at(qx, qy)
+    np.testing.assert_array_equal(kinked[0][per_pixel], ex[per_pixel])
+    np.testing.assert_array_equal(kinked[1][per_pixel], ey[per_pixel])
+    np.testing.assert_array_equal(kinked[0][~per_pixel], plain[0][~per_pixel])
+    err_plain = np.hypot(plain[0] - ex, plain[1] - ey)
+    err_kinked = np.hypot(kinked[0] - ex, kinked[1] - ey)
+    assert err_plain.max() > 1e-3 and err_plain[per_pixel].max() == err_plain.max()
+    assert err_kinked.max() < 0.1 * err_plain.max()
+    # every block the ray's half-line crosses (its pixels on both sides) is taken
+    cr, dt = side(qx, qy, ex, ey)
+    both = [(cr[r:r + rows, c:c + 64] > 0).any() and (cr[r:r + rows, c:c + 64] < 0).any()
+            and (dt[r:r + rows, c:c + 64] > 0).any()
+            for r in range(0, size[1], rows) for c in range(0, size[0], 64)]
+    assert np.all(blocks.ravel()[np.array(both)])
+    # a block taken has pixels within the margin of the ray's line, in its own rows or in
+    # the rows either side that its quadratic lattice reads
+    for (br, bc) in zip(*np.nonzero(blocks)):
+        r0, c0 = br * rows, min(bc * 64, size[0] - 64)
+        near = np.abs(cr[max(r0 - rows, 0):r0 + 2 * rows + 1, c0:c0 + 64])
+        assert near.min() <= KINK_MARGIN_PX + 1, (br, bc, near.min())
+    # the opposite half-line (the ray at alpha + pi) takes other blocks: only those about
+    # the origin (in its work item, within 32 rows) are both
+    opposite = kink_blocks(source_at, size, [lambda *a: tuple(-v for v in side(*a))], rows,
+                           quad=True)
+    both = np.nonzero(opposite & blocks)
+    assert opposite.sum() > len(both[0]) and blocks.sum() > len(both[0]) + 10, both
+    assert np.all(both[1] == int(origin[0]) // 64), both
+    assert np.all(np.abs(both[0] * rows - origin[1]) <= 32), both
+    sel = np.array([0, 5, 77, 150, 199])
+    sx, sy = lattice_maps(source_at, size, rows=rows, quad=True, kinks=[side], out_rows=sel)
+    np.testing.assert_array_equal(sx, kinked[0][sel])
+    np.testing.assert_array_equal(sy, kinked[1][sel])

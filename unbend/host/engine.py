@@ -1241,9 +1241,10 @@ class Undistorter:
         with its kink blocks, meets REFINE_TOLERANCE_PX with no more steps than those
         taken replaces the choice, where at most KINK_MAX_SHARE of the blocks are
         kink blocks (_kink_options).  Measured on the suite's wide lens with the
-        zero-order gain framed to fit at 1280x960 (2 Newton steps): the 16-point
-        quadratic lattice on every 4th row instead of every 2nd, 0.0032 px instead of
-        0.0067 px, kernel 1.43x (uint8 grey; docs/performance-lenses.md).  Sets the
+        zero-order gain framed to fit at 1280x960 (2 Newton steps): the 8-point
+        quadratic lattice on every 4th row instead of the 16-point one on every 2nd,
+        0.0032 px instead of 0.0067 px, kernel 1.42x (uint8 grey;
+        docs/performance-lenses.md).  Sets the
         steps, the build options and the mapping error; leaves them as they were
         otherwise."""
         if self.inverse is None or self.pixels_per_item != 64 or self.size[0] % 64 \

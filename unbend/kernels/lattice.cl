@@ -377,7 +377,7 @@
  * refine='auto''s measure is that of the kernel as built.  NaN positions never
  * flag a block.  -DKINK_RAYS=M chooses the rays: 1 the forward model's, 2 the
  * inverse's, 3 both; without it, the lattice everywhere.  The engine builds it
- * only to rescue a layout the kink alone holds back (engine._auto_refine).
+ * only to rescue a layout the kink alone holds back (engine._auto_kink_rescue).
  * NumPy twin: reference.lattice_maps(kinks=...). */
 #if defined(LATTICE_2D) && defined(NEWTON_MODEL) && defined(KINK_RAYS)
 #if (KINK_RAYS & 1) && INVERSE_KIND == 0 && defined(FWD_GAIN) && (FWD_GAIN == 2 || FWD_GAIN == 3)

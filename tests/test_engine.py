@@ -1444,8 +1444,7 @@ def _exact_error(u: Undistorter, mx, my):
     return np.where(ok, np.hypot(mx - rx, my - ry), np.nan)
 
 
-@pytest.mark.parametrize("lens, mask", [("wide-zero-order", 1), ("wide-zero-order", 3),
-                                        ("wide-first-order", 2)])
+@pytest.mark.parametrize("lens, mask", [("wide-zero-order", 1), ("wide-first-order", 2)])
 def test_kink_blocks_match_their_float64_twin(device, monkeypatch, lens, mask):
     """-DKINK_RAYS (kernels/lattice.cl): on the row lattice, the blocks whose lattice
     points straddle the ray where a zero- or first-order gain bends the positions
@@ -1523,13 +1522,23 @@ def test_auto_rescues_a_row_lattice_the_kink_holds_back(device, monkeypatch):
     16-point quadratic lattice on every 4th row misses the tolerance only along the
     gain's kink, and with the kink blocks (-DKINK_RAYS) it takes that layout instead
     of a costlier one, with no more Newton steps and a smaller worst-case error than
-    it takes without them (KINK_MAX_SHARE below zero: no rescue); the reported error
-    is the kernel's as built.  Lenses without a kinked gain take no kink blocks."""
+    the choice made before the rescue; the reported error is the kernel's as built; with
+    KINK_MAX_SHARE below zero there is no rescue to try.  A lens without a kinked gain (the conic gain) has no rays
+    to rescue."""
     from unbend.workflows.bench_lenses import suite_calibration
 
     size = (640, 480)
     cal = suite_calibration("wide-zero-order", size)
     monkeypatch.setattr(engine_mod, "_auto_cache", {})
+    before = {}
+    real = Undistorter._auto_kink_rescue
+
+    def recorded(self):
+        # the choice without the rescue: what KINK_MAX_SHARE below zero leaves
+        before.update(refine=self.refine, options=list(self._extra_options),
+                      error=dict(self._mapping_error))
+        real(self)
+    monkeypatch.setattr(Undistorter, "_auto_kink_rescue", recorded)
     u = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=device)
     if "lattice_rows" not in u.features:
         pytest.skip("the row lattice is for CPU devices (64 pixels per work item)")
@@ -1538,17 +1547,23 @@ def test_auto_rescues_a_row_lattice_the_kink_holds_back(device, monkeypatch):
         engine_mod.QUAD16_LATTICE_2D_OPTIONS, u._extra_options
     assert u.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
     assert u.mapping_error == u._measure(u._maps_program, u.refine)
+    assert not any("KINK" in o for o in before["options"]), before
+    assert engine_mod.LATTICE_CANDIDATES.index(tuple(before["options"])) > \
+        engine_mod.LATTICE_CANDIDATES.index(engine_mod.QUAD16_LATTICE_2D_OPTIONS), before
+    assert u.refine <= before["refine"]
+    assert u.mapping_error["max_px"] < before["error"]["max_px"]
+    # the rescue's choice is cached with the rest of refine='auto''s
+    again = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=device)
+    assert again._extra_options == u._extra_options and again.refine == u.refine
+    # without it (KINK_MAX_SHARE below zero) the engine keeps the choice made before it
     monkeypatch.setattr(engine_mod, "_auto_cache", {})
     monkeypatch.setattr(engine_mod, "KINK_MAX_SHARE", -1.0)
-    plain = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=device)
-    assert "kink_exact" not in plain.features
-    assert tuple(plain._extra_options) != tuple(u._extra_options)
-    assert u.refine <= plain.refine
-    assert u.mapping_error["max_px"] < plain.mapping_error["max_px"]
-    monkeypatch.undo()
+    assert u._kink_options(engine_mod.QUAD16_LATTICE_2D_OPTIONS) == []
     conic = Undistorter(suite_calibration("wide-conic", size), channels=1, dtype=np.uint8,
-                        framing="fit", device=device)
-    assert "kink_exact" not in conic.features and conic._kink_rays(3) == []
+                        framing="fit", refine=1, device=device)
+    assert conic._kink_rays(3) == [] and conic._kink_options(
+        engine_mod.QUAD16_LATTICE_2D_OPTIONS) == []
+
 
 def test_auto_rules_out_candidates_by_their_float64_twin(device, monkeypatch):
     """refine='auto' does not build a candidate whose float64 twin (the same

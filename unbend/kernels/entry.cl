@@ -118,6 +118,15 @@
 #define SKIP_OUTSIDE_BLOCK
 #endif
 #define SAMPLE_CW_SKIP SKIP_OUTSIDE_BLOCK
+/* the PPW pixels of row v from column ub, CW at a time, each with its own source offset */
+#define PER_PIXEL_GROUPS(PER_GROUP)                                                          \
+    for (int h_ = 0; h_ < PPW; h_ += CW) {                                                   \
+        const int ug = ub + h_;                                                              \
+        const ci u = ug + CLANES;                                                            \
+        cf bx, by;                                                                           \
+        source_offset(u, v, &bx, &by);                                                       \
+        PER_GROUP(u, ug, bx, by)                                                             \
+    }
 /* KINK_BLOCK(PER_GROUP): at the top of each block of the row lattice, a block the
  * kink of a zero- or first-order gain crosses (lattice.cl LAT_KINK_DECL) takes
  * every pixel's own position (source_offset), PER_GROUP##_EXACT group by group:
@@ -128,13 +137,7 @@
     if (kink_) {                                                                             \
         for (int r_ = 0; r_ < LATTICE_ROWS; ++r_) {                                          \
             const int v = vt + r_ < H ? vt + r_ : H - 1;                                     \
-            for (int h_ = 0; h_ < PPW; h_ += CW) {                                           \
-                const int ug = ub + h_;                                                      \
-                const ci u = ug + CLANES;                                                    \
-                cf bx, by;                                                                   \
-                source_offset(u, v, &bx, &by);                                               \
-                PER_GROUP(u, ug, bx, by)                                                     \
-            }                                                                                \
+            PER_PIXEL_GROUPS(PER_GROUP)                                                      \
         }                                                                                    \
     } else
 #else
@@ -155,14 +158,7 @@
         PER_GROUP(u, ug, bx, by)                                                             \
     }
 #else
-#define COORDINATE_GROUPS(PER_GROUP)                                                         \
-    for (int h = 0; h < PPW; h += CW) {                                                      \
-        const int ug = ub + h;                                                               \
-        const ci u = ug + CLANES;                                                            \
-        cf bx, by;                                                                           \
-        source_offset(u, v, &bx, &by);                                                       \
-        PER_GROUP(u, ug, bx, by)                                                             \
-    }
+#define COORDINATE_GROUPS(PER_GROUP) PER_PIXEL_GROUPS(PER_GROUP)
 #endif
 #define SAMPLE_CW_LAT(g) LAT_GROUP(g, SAMPLE_CW)
 

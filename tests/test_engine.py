@@ -1102,10 +1102,46 @@ def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
     assert (interior & ~window).sum() > 0.1 * interior.sum()
     plain = _built_with(monkeypatch, "-DNO_GATHER=1", cal, channels=1, dtype=dtype,
                         framing="fit", refine=2, device=device)
-    assert set(fast.features) - set(plain.features) == {"gather"}
+    # (the gathers first, where the engine builds them, go with the gathers)
+    assert set(fast.features) - set(plain.features) - {"gather_first"} == {"gather"}
     img = np.random.default_rng(23).integers(0, np.iinfo(dtype).max, (size[1], size[0]),
                                              endpoint=True, dtype=dtype)
     assert np.array_equal(fast(img), plain(img))
+
+
+@pytest.mark.parametrize("lens, framing, dtype, first", [
+    ("wide", "fit", np.uint8, True), ("wide", "fit", np.uint16, True),
+    ("bench", "same", np.uint8, False), ("bench", "same", np.uint16, True),
+    ("wide", "fit", np.float32, False)])
+def test_gathers_first_change_no_byte(device, monkeypatch, lens, framing, dtype, first):
+    """x86 AVX2, uint8 and uint16 grey (-DGATHER_FIRST, x86/rows.cl): the gathers
+    tried before the row windows give the bytes of the windows first.  The engine
+    builds it for uint16 grey, and for uint8 grey where fewer than
+    PAIRS_MIN_WINDOW_SHARE of the interior groups fit a row window (framed to fit on
+    the wide lens; framed `same` on the bench lens they all do); float32 grey has no
+    gathers."""
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    size = (640, 480)
+    cal = suite_calibration(lens, size)
+    kw = dict(channels=1, dtype=dtype, framing=framing, device=device)
+    built = Undistorter(cal, **kw)
+    if "gather" not in built.features and dtype != np.float32:
+        pytest.skip("the gathers are for x86 AVX2 CPU devices")
+    assert ("gather_first" in built.features) == first, (built.features, built.window_share)
+    assert ("-DGATHER_FIRST=1" in built._image_options) == first
+    assert (built.window_share < engine_mod.PAIRS_MIN_WINDOW_SHARE) == (framing == "fit")
+    if not first:
+        return
+    real = engine_mod.get_program
+    with monkeypatch.context() as m:
+        m.setattr(engine_mod, "get_program", lambda ctx, src, opts=(): real(
+            ctx, src, [o for o in opts if "GATHER_FIRST" not in o]))
+        plain = Undistorter(cal, **kw)
+    assert set(built.features) - set(plain.features) == {"gather_first"}
+    img = np.random.default_rng(29).integers(0, np.iinfo(dtype).max, (size[1], size[0]),
+                                             endpoint=True, dtype=dtype)
+    assert np.array_equal(built(img), plain(img))
 
 
 def _opencv_fisheye_zoomed_out(size):

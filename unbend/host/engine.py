@@ -808,7 +808,10 @@ class Undistorter:
     def _pair_options(self, maps) -> list:
         """["-DNO_GROUP_PAIRS=1"] for a one-channel bilinear engine on the x86
         add-ons whose frame has fewer than PAIRS_MIN_WINDOW_SHARE of its interior
-        groups in a row window (measured on the engine's own maps, ``maps()``), else []."""
+        groups in a row window (measured on the engine's own maps, ``maps()``), and
+        "-DGATHER_FIRST=1" there for uint8, and for every uint16 one (x86/rows.cl: the
+        gathers tried before the row windows; measured on Zen 2, uint16 grey 0.99-1.11x,
+        uint8 grey framed to fit 0.99-1.10x, docs/performance-lenses.md)."""
         self.window_share = None
         if not (self.addons and self.vector_width == 8 and self.plan.channels == 1
                 and self.interpolation == "bilinear"):
@@ -817,11 +820,17 @@ class Undistorter:
         # defaults (one channel, uint8, bilinear): where its compiler did not build
         # the pairs (16-lane coordinates on AVX-512, no floor instruction), this
         # engine's image program does not either, and the share would be unused
+        # the gathers before the row windows (x86/rows.cl -DGATHER_FIRST): for uint16
+        # grey, and for uint8 grey where few groups fit (float32 grey has no gathers)
+        first = ["-DGATHER_FIRST=1"] if self.dtype == np.uint16 else []
         if "group_pairs" not in self._maps_features():
-            return []
+            return first
         # a build: under _fix_format's lock, or in the constructor
         self.window_share = window_share(*maps())
-        return ["-DNO_GROUP_PAIRS=1"] if self.window_share < PAIRS_MIN_WINDOW_SHARE else []
+        if self.window_share >= PAIRS_MIN_WINDOW_SHARE:
+            return first
+        return ["-DNO_GROUP_PAIRS=1", "-DGATHER_FIRST=1"] if self.dtype != np.float32 else \
+            ["-DNO_GROUP_PAIRS=1"]
 
     def _build_maps(self):
         """The engine's own maps, during an image build (under _fix_format's lock, or

@@ -94,6 +94,10 @@ FEATURES = {
                                 "(the ray at its angle alpha) take each pixel's own "
                                 "position (-DKINK_RAYS; refine='auto' builds it where the "
                                 "kink alone holds a layout back)"),
+    "gather_first": (1048576, None, "x86 AVX2 bilinear, uint8 and uint16 grey: the gathers tried "
+                                    "before the row windows (-DGATHER_FIRST; the engine builds "
+                                    "it for uint16, and for uint8 where few groups fit a "
+                                    "window)"),
 }
 
 

@@ -375,6 +375,12 @@ __kernel void maps(__global float *restrict map_x, __global float *restrict map_
 #define FEATURE_BLOCK_SKIP 0
 #endif
 
+#ifdef X86_GATHER_FIRST
+#define FEATURE_GATHER_FIRST 1048576
+#else
+#define FEATURE_GATHER_FIRST 0
+#endif
+
 #ifdef KINK_EXACT
 #define FEATURE_KINK_EXACT 524288
 #else
@@ -389,5 +395,5 @@ __kernel void features(__global int *out)
              FEATURE_INTERIOR_ROUND | FEATURE_LATTICE_FULL | FEATURE_LATTICE_ROWS |
              FEATURE_LATTICE_DENSE | FEATURE_GROUP_PAIRS | FEATURE_LATTICE_QUAD |
              FEATURE_PREFETCH | FEATURE_GATHER | FEATURE_BLOCK_SKIP |
-             FEATURE_KINK_EXACT;
+             FEATURE_KINK_EXACT | FEATURE_GATHER_FIRST;
 }

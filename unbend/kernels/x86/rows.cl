@@ -268,6 +268,20 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
 {
     ROW_WINDOW_VARS_K()
     PREFETCH_AHEAD(wxlo, wylo, W);
+#if defined(GATHER_FIRST) && defined(X86_GATHER_TAPS)
+    /* -DGATHER_FIRST: the gathers before the row windows, whose tests (lane extracts,
+     * compares and a branch the slanted rows of a frame framed to fit mispredict) cost
+     * about what they save where few groups fit.  The same taps, so the same bytes.
+     * Measured on Zen 2 (kernel, same process, 1280x960 unless named): uint16 grey
+     * 0.99-1.11x (11 cases, framed `same` and to fit: windows of 32 bytes take four
+     * shuffles and two ORs a row); uint8 grey framed to fit 1.10x (the wide lens,
+     * window share 0.31), 1.05x (Kannala-Brandt, 0.13), 0.99x (a 122-degree lens at
+     * 640x480, 0.12), framed `same` (shares 0.92-1.0) 0.98-1.02x.  The engine builds it
+     * for uint16 grey, and for uint8 grey below PAIRS_MIN_WINDOW_SHARE. */
+    if (interior && x86_gather_taps_c1(src, W, H, cx, y0, A0_0, B0_0, A1_0, B1_0))
+        return 1;
+#define X86_GATHER_FIRST 1
+#endif
 #ifdef X86_SHORT_WINDOW
     if (ROW_WINDOW_FITS_K(, 7u, 9)) {
         x86_short_taps_c1(src, W, wxlo, wylo, wdy, wo, A0_0, B0_0, A1_0, B1_0);

@@ -1124,7 +1124,8 @@ def test_gathers_first_change_no_byte(device, monkeypatch, lens, framing, dtype,
 
     size = (640, 480)
     cal = suite_calibration(lens, size)
-    kw = dict(channels=1, dtype=dtype, framing=framing, device=device)
+    # an explicit step count: no lattice search (the choice reads the engine's own maps)
+    kw = dict(channels=1, dtype=dtype, framing=framing, refine=2, device=device)
     built = Undistorter(cal, **kw)
     if "gather" not in built.features and dtype != np.float32:
         pytest.skip("the gathers are for x86 AVX2 CPU devices")

@@ -954,7 +954,8 @@ def _pairs_match(device, monkeypatch, cal, refine, framing, channels, dtype, see
     require_feature(fast, "group_pairs")
     with monkeypatch.context() as m:
         plain = _built_with(m, "-DNO_GROUP_PAIRS=1", cal, **kw)
-    assert set(fast.features) - set(plain.features) == {"group_pairs"}
+    # (the gathered pairs, uint8 and uint16 grey, go with the pairs)
+    assert set(fast.features) - set(plain.features) - {"gather_pairs"} == {"group_pairs"}
     assert np.array_equal(fast(img), plain(img)), (cal.image_size, refine)
 
 
@@ -1003,35 +1004,72 @@ def test_window_share_counts_the_groups_a_row_window_takes():
 
 
 def test_group_pairs_only_where_most_groups_fit_a_window(device):
-    """One-channel engines build the group pairs only where at least
+    """One-channel engines build the window pairs only where at least
     PAIRS_MIN_WINDOW_SHARE of the interior groups fit a row window, measured on
-    their own maps: the bench lens framed `same` (every group) keeps them; the
-    suite's wide lens framed to fit (the source sampled at a scale of about 2.4
-    at the centre: about 0.3 fit) does not, and its output is the same bytes.
-    uint8 RGBA keeps its pairs either way (they take no window)."""
+    their own maps: the bench lens framed `same` (every group) keeps them, windows
+    first; the suite's wide lens framed to fit (the source sampled at a scale of
+    about 2.4 at the centre: about 0.3 fit) keeps them for uint8 grey with both
+    groups' gathers first, and builds float32 grey without them; the outputs are
+    the same bytes.  uint8 RGBA keeps its pairs either way (they take no window)."""
     from unbend.workflows.bench_lenses import suite_calibration
 
     size = (640, 480)
     same = Undistorter(bench_calibration(size), channels=1, dtype=np.uint8, refine=1,
                        device=device)
     require_feature(same, "group_pairs")
-    assert same.window_share > 0.9
+    assert same.window_share > 0.9 and "gather_first" not in same.features
+    assert "gather_pairs" in same.features        # where a pair misses the windows
     cal = suite_calibration("wide", size)
     fit = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", refine=1, device=device)
     assert fit.window_share < engine_mod.PAIRS_MIN_WINDOW_SHARE
-    assert "group_pairs" not in fit.features
+    assert {"group_pairs", "gather_pairs", "gather_first"} <= set(fit.features)
     assert fit.window_share == engine_mod.window_share(*fit.maps()) == fit.info()["window_share"]
-    paired = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", refine=1, device=device)
+    f32 = Undistorter(cal, channels=1, dtype=np.float32, framing="fit", refine=1, device=device)
+    assert "group_pairs" not in f32.features and "gather_pairs" not in f32.features
+    paired = Undistorter(cal, channels=1, dtype=np.float32, framing="fit", refine=1,
+                         device=device)
     paired._pair_options = lambda maps: []
     paired._build_image_kernel()
     assert "group_pairs" in paired.features
-    img = np.random.default_rng(31).integers(0, 256, (size[1], size[0]), dtype=np.uint8)
-    assert np.array_equal(fit(img), paired(img))
+    img = np.random.default_rng(31).random((size[1], size[0]), dtype=np.float32)
+    assert np.array_equal(f32(img).view(np.uint8), paired(img).view(np.uint8))
     # the format from the first image: the share measured under the engine's lock
     late = Undistorter(cal, framing="fit", refine=1, device=device)
-    assert np.array_equal(late(img), fit(img)) and "group_pairs" not in late.features
+    assert np.array_equal(late(img), f32(img)) and "group_pairs" not in late.features
     rgba = Undistorter(cal, channels=4, dtype=np.uint8, framing="fit", refine=1, device=device)
     assert rgba.window_share is None and "group_pairs" in rgba.features
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("first", [True, False])
+def test_gathered_pairs_match_one_group_at_a_time(device, monkeypatch, dtype, first):
+    """x86 AVX2, uint8 and uint16 grey (x86/rows.cl X86_GATHER_PAIR): two groups
+    gathered at once give the bytes of the kernel without them (-DNO_GATHER_PAIRS),
+    with the gathers before the windows' tests (-DGATHER_FIRST, as the engine builds
+    it where fewer than half the groups fit a window) and after them (the pairs that
+    miss a window), on the wide lens framed to fit and full-range noise."""
+    from unbend.workflows.bench_lenses import suite_calibration
+
+    size = (640, 192)
+    cal = suite_calibration("wide", size)
+    kw = dict(channels=1, dtype=dtype, framing="fit", refine=2, device=device)
+    real = engine_mod.get_program
+
+    def built(extra, drop):
+        with monkeypatch.context() as m:
+            m.setattr(engine_mod, "get_program", lambda ctx, src, opts=(): real(
+                ctx, src, [o for o in list(opts) + extra if not (drop and drop in o)]))
+            return Undistorter(cal, **kw)
+
+    extra, drop = (["-DGATHER_FIRST=1"], None) if first else ([], "GATHER_FIRST")
+    fast = built(extra, drop)
+    require_feature(fast, "gather_pairs")
+    assert ("gather_first" in fast.features) == first
+    plain = built(extra + ["-DNO_GATHER_PAIRS=1"], drop)
+    assert set(fast.features) - set(plain.features) == {"gather_pairs"}
+    img = np.random.default_rng(37).integers(0, np.iinfo(dtype).max, (size[1], size[0]),
+                                             endpoint=True, dtype=dtype)
+    assert np.array_equal(fast(img), plain(img))
 
 
 @pytest.mark.parametrize("channels", [1, 4])
@@ -1102,8 +1140,9 @@ def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
     assert (interior & ~window).sum() > 0.1 * interior.sum()
     plain = _built_with(monkeypatch, "-DNO_GATHER=1", cal, channels=1, dtype=dtype,
                         framing="fit", refine=2, device=device)
-    # (the gathers first, where the engine builds them, go with the gathers)
-    assert set(fast.features) - set(plain.features) - {"gather_first"} == {"gather"}
+    # (the gathers first and the gathered pairs, where the engine builds them, go with
+    # the gathers)
+    assert set(fast.features) - set(plain.features) - {"gather_first", "gather_pairs"} == {"gather"}
     img = np.random.default_rng(23).integers(0, np.iinfo(dtype).max, (size[1], size[0]),
                                              endpoint=True, dtype=dtype)
     assert np.array_equal(fast(img), plain(img))
@@ -1111,15 +1150,14 @@ def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
 
 @pytest.mark.parametrize("lens, framing, dtype, first", [
     ("wide", "fit", np.uint8, True), ("wide", "fit", np.uint16, True),
-    ("bench", "same", np.uint8, False), ("bench", "same", np.uint16, True),
+    ("bench", "same", np.uint8, False), ("bench", "same", np.uint16, False),
     ("wide", "fit", np.float32, False)])
 def test_gathers_first_change_no_byte(device, monkeypatch, lens, framing, dtype, first):
     """x86 AVX2, uint8 and uint16 grey (-DGATHER_FIRST, x86/rows.cl): the gathers
     tried before the row windows give the bytes of the windows first.  The engine
-    builds it for uint16 grey, and for uint8 grey where fewer than
-    PAIRS_MIN_WINDOW_SHARE of the interior groups fit a row window (framed to fit on
-    the wide lens; framed `same` on the bench lens they all do); float32 grey has no
-    gathers."""
+    builds it where fewer than PAIRS_MIN_WINDOW_SHARE of the interior groups fit a
+    row window (framed to fit on the wide lens; framed `same` on the bench lens they
+    all do); float32 grey has no gathers."""
     from unbend.workflows.bench_lenses import suite_calibration
 
     size = (640, 480)

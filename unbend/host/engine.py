@@ -388,6 +388,10 @@ def _model_key(m) -> str:
 #: (uint8 RGBA's pairs take no window and stay): framed to fit (shares 0.12-0.35), the
 #: grey kernels 0.99-1.13x (median 1.05x) the speed of the same engines with the pairs,
 #: on six suite lens and size cases and three real lenses (docs/performance-lenses.md).
+#: Below it uint8 and uint16 grey keep the pairs, with both groups' taps gathered before
+#: the windows' tests (x86/rows.cl X86_GATHER_PAIR, -DGATHER_FIRST): 1.08-1.24x the
+#: kernel without the pairs on the same cases (Zen 2); float32 grey, gathered, 0.82-0.99x,
+#: builds without them.
 PAIRS_MIN_WINDOW_SHARE = 0.5
 
 
@@ -806,12 +810,15 @@ class Undistorter:
         self._image_launch = self._launch_size()
 
     def _pair_options(self, maps) -> list:
-        """["-DNO_GROUP_PAIRS=1"] for a one-channel bilinear engine on the x86
-        add-ons whose frame has fewer than PAIRS_MIN_WINDOW_SHARE of its interior
-        groups in a row window (measured on the engine's own maps, ``maps()``), and
-        "-DGATHER_FIRST=1" there for uint8, and for every uint16 one (x86/rows.cl: the
-        gathers tried before the row windows; measured on Zen 2, uint16 grey 0.99-1.11x,
-        uint8 grey framed to fit 0.99-1.10x, docs/performance-lenses.md)."""
+        """The group pairs' and gathers' build options of a one-channel bilinear engine
+        on the x86 add-ons, from the share of its interior groups that fit a row window
+        (``window_share``, measured on the engine's own maps, ``maps()``).  At least
+        PAIRS_MIN_WINDOW_SHARE: none (the pairs with their windows first, the gathered
+        pairs where a pair misses them).  Fewer: "-DGATHER_FIRST=1" for uint8 and uint16
+        grey (both groups' gathers before the windows' tests), "-DNO_GROUP_PAIRS=1" for
+        float32 grey (which has no gathers).  Where the maps program has no pairs
+        (16-lane coordinates), uint16 grey takes the gathers first (x86/rows.cl;
+        measured on Zen 2, docs/performance-lenses.md)."""
         self.window_share = None
         if not (self.addons and self.vector_width == 8 and self.plan.channels == 1
                 and self.interpolation == "bilinear"):
@@ -820,17 +827,17 @@ class Undistorter:
         # defaults (one channel, uint8, bilinear): where its compiler did not build
         # the pairs (16-lane coordinates on AVX-512, no floor instruction), this
         # engine's image program does not either, and the share would be unused
-        # the gathers before the row windows (x86/rows.cl -DGATHER_FIRST): for uint16
-        # grey, and for uint8 grey where few groups fit (float32 grey has no gathers)
-        first = ["-DGATHER_FIRST=1"] if self.dtype == np.uint16 else []
         if "group_pairs" not in self._maps_features():
-            return first
+            # no pairs: the gathers before the row windows for uint16 grey (x86/rows.cl
+            # -DGATHER_FIRST; float32 grey has no gathers)
+            return ["-DGATHER_FIRST=1"] if self.dtype == np.uint16 else []
         # a build: under _fix_format's lock, or in the constructor
         self.window_share = window_share(*maps())
         if self.window_share >= PAIRS_MIN_WINDOW_SHARE:
-            return first
-        return ["-DNO_GROUP_PAIRS=1", "-DGATHER_FIRST=1"] if self.dtype != np.float32 else \
-            ["-DNO_GROUP_PAIRS=1"]
+            return []
+        # few groups fit: uint8 and uint16 grey keep the pairs with the gathers tried
+        # first (x86/rows.cl X86_GATHER_PAIR), float32 grey samples one group at a time
+        return ["-DNO_GROUP_PAIRS=1"] if self.dtype == np.float32 else ["-DGATHER_FIRST=1"]
 
     def _build_maps(self):
         """The engine's own maps, during an image build (under _fix_format's lock, or

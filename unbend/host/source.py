@@ -96,8 +96,11 @@ FEATURES = {
                                 "kink alone holds a layout back)"),
     "gather_first": (1048576, None, "x86 AVX2 bilinear, uint8 and uint16 grey: the gathers tried "
                                     "before the row windows (-DGATHER_FIRST; the engine builds "
-                                    "it for uint16, and for uint8 where few groups fit a "
-                                    "window)"),
+                                    "it where few groups fit a window, and for uint16 "
+                                    "without the group pairs)"),
+    "gather_pairs": (2097152, "NO_GATHER_PAIRS", "x86 AVX2 bilinear, uint8 and uint16 grey: two "
+                                                 "interior groups whose taps are gathered sampled "
+                                                 "at once, their dependency chains interleaved"),
 }
 
 

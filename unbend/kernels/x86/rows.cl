@@ -236,15 +236,20 @@ INLINE void x86_short_taps_c1(__global const pix_t *restrict src, const int W, c
  * grey 1.03-1.06x; float32
  * grey, one gather per tap or one 64-bit word per lane and row, 0.88-0.99x, so it
  * keeps the per-lane loads.  -DNO_GATHER: the per-lane loads. */
-INLINE int x86_gather_taps_c1(__global const pix_t *restrict src, const int W, const int H,
-                              const vi cx, const vi y0,
-                              vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
+#if DTYPE == 0
+/* whether the gathers apply to interior lanes at columns cx, rows y0: every lane's
+ * bottom word inside the frame */
+#define X86_GATHER_OK(cx, y0) ALL_LANES((y0) * W + (cx) + W <= W * H - 4)
+#else
+#define X86_GATHER_OK(cx, y0) 1
+#endif
+INLINE void x86_gather_loads_c1(__global const pix_t *restrict src, const int W,
+                                const vi cx, const vi y0,
+                                vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
 {
     const vi I0 = y0 * W + cx, I1 = I0 + W;
     const int *p = (const int *)(size_t)src;
 #if DTYPE == 0
-    if (!ALL_LANES(I1 <= W * H - 4))
-        return 0;
     const vi P0 = __builtin_ia32_gatherd_d256((vi)(0), p, I0, (vi)(-1), 1);
     const vi P1 = __builtin_ia32_gatherd_d256((vi)(0), p, I1, (vi)(-1), 1);
     *A0_0 = TO_F(P0 & 0xFF); *B0_0 = TO_F((P0 >> 8) & 0xFF);
@@ -255,6 +260,14 @@ INLINE int x86_gather_taps_c1(__global const pix_t *restrict src, const int W, c
     *A0_0 = TO_F(P0 & 0xFFFF); *B0_0 = TO_F(as_int8(as_uint8(P0) >> 16));
     *A1_0 = TO_F(P1 & 0xFFFF); *B1_0 = TO_F(as_int8(as_uint8(P1) >> 16));
 #endif
+}
+INLINE int x86_gather_taps_c1(__global const pix_t *restrict src, const int W, const int H,
+                              const vi cx, const vi y0,
+                              vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
+{
+    if (!X86_GATHER_OK(cx, y0))
+        return 0;
+    x86_gather_loads_c1(src, W, cx, y0, A0_0, B0_0, A1_0, B1_0);
     return 1;
 }
 #define X86_GATHER_TAPS 1
@@ -277,7 +290,8 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
      * shuffles and two ORs a row); uint8 grey framed to fit 1.10x (the wide lens,
      * window share 0.31), 1.05x (Kannala-Brandt, 0.13), 0.99x (a 122-degree lens at
      * 640x480, 0.12), framed `same` (shares 0.92-1.0) 0.98-1.02x.  The engine builds it
-     * for uint16 grey, and for uint8 grey below PAIRS_MIN_WINDOW_SHARE. */
+     * for uint8 and uint16 grey below PAIRS_MIN_WINDOW_SHARE (where x86_pair takes it
+     * too: X86_GATHER_PAIR), and for uint16 grey without the group pairs. */
     if (interior && x86_gather_taps_c1(src, W, H, cx, y0, A0_0, B0_0, A1_0, B1_0))
         return 1;
 #define X86_GATHER_FIRST 1
@@ -555,6 +569,30 @@ INLINE void x86_store_c3(__global pix_t *restrict q, const vpix R, const vpix G,
         const vf bot = a1 + wx##k * (b1 - a1);                                              \
         ((__global vpix_u *)q##k)->v = PAIR_OUT(top + wy##k * (bot - top));                 \
     }
+#if defined(X86_GATHER_TAPS) && !defined(NO_GATHER_PAIRS)
+/* The gathered pairs (uint8 and uint16 grey): both groups' taps by the gathers
+ * (x86_gather_loads_c1), their lerps and stores in one block, where every lane of
+ * both groups can gather; else 0 and each group on its own.  With -DGATHER_FIRST
+ * before the windows' tests, else where a pair misses the windows.  The same taps
+ * and float operations as one group at a time, so the same bytes.  Measured on Zen 2
+ * (kernel, same process, 1280x960 unless named): framed to fit, where a third or
+ * fewer of the groups fit a window (the suite's wide lens with the conic, zero- and
+ * first-order gains; real 122-degree and two fisheye lenses at their own sizes,
+ * 640x480 to 640x720), 1.08-1.24x the kernel without the pairs; where most fit
+ * (framed `same`), 0.98-1.03x, and 1.02-1.07x on the division lens framed to fit
+ * (share 0.81).  -DNO_GATHER_PAIRS: none. */
+#define X86_GATHER_PAIR                                                                     \
+    if (X86_GATHER_OK(cx0, y00) & X86_GATHER_OK(cx1, y01)) {                             \
+        vf a00, b00, a10, b10, a01, b01, a11, b11;                                       \
+        x86_gather_loads_c1(src, W, cx0, y00, &a00, &b00, &a10, &b10);                   \
+        x86_gather_loads_c1(src, W, cx1, y01, &a01, &b01, &a11, &b11);                   \
+        const vf top0 = a00 + wx0 * (b00 - a00), bot0 = a10 + wx0 * (b10 - a10);         \
+        const vf top1 = a01 + wx1 * (b01 - a01), bot1 = a11 + wx1 * (b11 - a11);         \
+        ((__global vpix_u *)q0)->v = PAIR_OUT(top0 + wy0 * (bot0 - top0));               \
+        ((__global vpix_u *)q1)->v = PAIR_OUT(top1 + wy1 * (bot1 - top1));               \
+        return 1;                                                                        \
+    }
+#endif
 INLINE int x86_pair(__global const pix_t *restrict src, __global pix_t *restrict dst,
                     const int W, const int H, const int v,
                     const vi u0, const int ug0, const vf bx0, const vf by0,
@@ -570,16 +608,23 @@ INLINE int x86_pair(__global const pix_t *restrict src, __global pix_t *restrict
 #if DTYPE == 2
     PREFETCH_OUT(q1, W);
 #endif
+#if defined(X86_GATHER_PAIR) && defined(GATHER_FIRST)
+    X86_GATHER_PAIR
+#endif
 #ifdef X86_SHORT_WINDOW
     if (ROW_WINDOW_FITS_K(0, 7u, 9) & ROW_WINDOW_FITS_K(1, 7u, 9)) {
         PAIR_LERP(0, x86_short_taps_c1) PAIR_LERP(1, x86_short_taps_c1)
         return 1;
     }
 #endif
-    if (!(ROW_WINDOW_FITS_K(0, 14u, 16) & ROW_WINDOW_FITS_K(1, 14u, 16)))
-        return 0;
-    PAIR_LERP(0, x86_window_taps_c1) PAIR_LERP(1, x86_window_taps_c1)
-    return 1;
+    if (ROW_WINDOW_FITS_K(0, 14u, 16) & ROW_WINDOW_FITS_K(1, 14u, 16)) {
+        PAIR_LERP(0, x86_window_taps_c1) PAIR_LERP(1, x86_window_taps_c1)
+        return 1;
+    }
+#if defined(X86_GATHER_PAIR) && !defined(GATHER_FIRST)
+    X86_GATHER_PAIR
+#endif
+    return 0;
 }
 #undef PAIR_LERP
 #else

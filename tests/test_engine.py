@@ -1003,14 +1003,15 @@ def test_window_share_counts_the_groups_a_row_window_takes():
     assert engine_mod.window_share(mx, y) == 0.0
 
 
-def test_group_pairs_only_where_most_groups_fit_a_window(device):
-    """One-channel engines build the window pairs only where at least
-    PAIRS_MIN_WINDOW_SHARE of the interior groups fit a row window, measured on
-    their own maps: the bench lens framed `same` (every group) keeps them, windows
-    first; the suite's wide lens framed to fit (the source sampled at a scale of
-    about 2.4 at the centre: about 0.3 fit) keeps them for uint8 grey with both
-    groups' gathers first, and builds float32 grey without them; the outputs are
-    the same bytes.  uint8 RGBA keeps its pairs either way (they take no window)."""
+def test_window_share_orders_the_pairs_taps(device):
+    """One-channel engines keep the group pairs and order their taps by the share of
+    interior groups that fit a row window, measured on their own maps: at least
+    PAIRS_MIN_WINDOW_SHARE (the bench lens framed `same`, every group), the windows
+    first and the gathered pairs where a pair misses them; fewer (the suite's wide
+    lens framed to fit, the source sampled at a scale of about 2.4 at the centre:
+    about 0.3 fit), the gathers (float32 grey: the pair loads) first.  The format
+    from the first image measures the share under the engine's lock; uint8 RGBA
+    keeps its pairs (they take no window) and measures none."""
     from unbend.workflows.bench_lenses import suite_calibration
 
     size = (640, 480)
@@ -1020,31 +1021,25 @@ def test_group_pairs_only_where_most_groups_fit_a_window(device):
     assert same.window_share > 0.9 and "gather_first" not in same.features
     assert "gather_pairs" in same.features        # where a pair misses the windows
     cal = suite_calibration("wide", size)
-    fit = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", refine=1, device=device)
-    assert fit.window_share < engine_mod.PAIRS_MIN_WINDOW_SHARE
-    assert {"group_pairs", "gather_pairs", "gather_first"} <= set(fit.features)
-    assert fit.window_share == engine_mod.window_share(*fit.maps()) == fit.info()["window_share"]
-    f32 = Undistorter(cal, channels=1, dtype=np.float32, framing="fit", refine=1, device=device)
-    assert "group_pairs" not in f32.features and "gather_pairs" not in f32.features
-    paired = Undistorter(cal, channels=1, dtype=np.float32, framing="fit", refine=1,
-                         device=device)
-    paired._pair_options = lambda maps: []
-    paired._build_image_kernel()
-    assert "group_pairs" in paired.features
-    img = np.random.default_rng(31).random((size[1], size[0]), dtype=np.float32)
-    assert np.array_equal(f32(img).view(np.uint8), paired(img).view(np.uint8))
-    # the format from the first image: the share measured under the engine's lock
+    for dtype in (np.uint8, np.float32):
+        fit = Undistorter(cal, channels=1, dtype=dtype, framing="fit", refine=1, device=device)
+        assert fit.window_share < engine_mod.PAIRS_MIN_WINDOW_SHARE
+        assert {"group_pairs", "gather_pairs", "gather_first"} <= set(fit.features), dtype
+        assert fit.window_share == engine_mod.window_share(*fit.maps()) == fit.info()["window_share"]
     late = Undistorter(cal, framing="fit", refine=1, device=device)
-    assert np.array_equal(late(img), f32(img)) and "group_pairs" not in late.features
+    img = np.random.default_rng(31).random((size[1], size[0]), dtype=np.float32)
+    assert np.array_equal(late(img).view(np.uint8), fit(img).view(np.uint8))
+    assert "gather_first" in late.features and late.window_share == fit.window_share
     rgba = Undistorter(cal, channels=4, dtype=np.uint8, framing="fit", refine=1, device=device)
     assert rgba.window_share is None and "group_pairs" in rgba.features
 
 
-@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
 @pytest.mark.parametrize("first", [True, False])
 def test_gathered_pairs_match_one_group_at_a_time(device, monkeypatch, dtype, first):
-    """x86 AVX2, uint8 and uint16 grey (x86/rows.cl X86_GATHER_PAIR): two groups
-    gathered at once give the bytes of the kernel without them (-DNO_GATHER_PAIRS),
+    """x86 AVX2, one-channel (x86/rows.cl X86_GATHER_PAIR): two groups gathered
+    (float32: pair-loaded) at once give the bytes of the kernel without them
+    (-DNO_GATHER_PAIRS),
     with the gathers before the windows' tests (-DGATHER_FIRST, as the engine builds
     it where fewer than half the groups fit a window) and after them (the pairs that
     miss a window), on the wide lens framed to fit and full-range noise."""
@@ -1067,9 +1062,10 @@ def test_gathered_pairs_match_one_group_at_a_time(device, monkeypatch, dtype, fi
     assert ("gather_first" in fast.features) == first
     plain = built(extra + ["-DNO_GATHER_PAIRS=1"], drop)
     assert set(fast.features) - set(plain.features) == {"gather_pairs"}
-    img = np.random.default_rng(37).integers(0, np.iinfo(dtype).max, (size[1], size[0]),
-                                             endpoint=True, dtype=dtype)
-    assert np.array_equal(fast(img), plain(img))
+    rng = np.random.default_rng(37)
+    img = (rng.random((size[1], size[0]), dtype=np.float32) if dtype == np.float32 else
+           rng.integers(0, np.iinfo(dtype).max, (size[1], size[0]), endpoint=True, dtype=dtype))
+    assert np.array_equal(fast(img).view(np.uint8), plain(img).view(np.uint8))
 
 
 @pytest.mark.parametrize("channels", [1, 4])
@@ -1119,11 +1115,12 @@ def test_prefetch_changes_no_byte(device, monkeypatch, channels):
     assert np.array_equal(fast(img), plain(img))
 
 
-@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
 def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
-    """x86 AVX2, uint8 and uint16 grey: the taps of interior groups the row
-    windows miss, gathered (x86/rows.cl x86_gather_taps_c1, vpgatherdd), give
-    the bytes of the per-lane loads (-DNO_GATHER), on the wide lens framed to
+    """x86 AVX2, one-channel: the taps of interior groups the row windows miss,
+    gathered (uint8 and uint16 grey: x86/rows.cl x86_gather_taps_c1, vpgatherdd)
+    or pair-loaded (float32 grey: x86_pairload_taps_c1, one 8-byte load per lane and
+    row), give the bytes of the per-lane loads (-DNO_GATHER), on the wide lens framed to
     fit, where many groups' rows slant across their 8 lanes (checked here on
     the engine's own maps: more than a tenth of the interior groups miss the
     windows), and on full-range noise."""
@@ -1134,7 +1131,8 @@ def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
     # an explicit step count: the closed form at every pixel, no lattice search (the
     # sampler is the same; positions only need to be the kernel's own here)
     fast = Undistorter(cal, channels=1, dtype=dtype, framing="fit", refine=2, device=device)
-    require_feature(fast, "gather")
+    feature = "pair_loads" if dtype == np.float32 else "gather"
+    require_feature(fast, feature)
     mx, my = fast.maps()
     interior, window = engine_mod.window_groups(mx, my)
     assert (interior & ~window).sum() > 0.1 * interior.sum()
@@ -1142,22 +1140,23 @@ def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
                         framing="fit", refine=2, device=device)
     # (the gathers first and the gathered pairs, where the engine builds them, go with
     # the gathers)
-    assert set(fast.features) - set(plain.features) - {"gather_first", "gather_pairs"} == {"gather"}
-    img = np.random.default_rng(23).integers(0, np.iinfo(dtype).max, (size[1], size[0]),
-                                             endpoint=True, dtype=dtype)
-    assert np.array_equal(fast(img), plain(img))
+    assert set(fast.features) - set(plain.features) - {"gather_first", "gather_pairs"} == {feature}
+    rng = np.random.default_rng(23)
+    img = (rng.random((size[1], size[0]), dtype=np.float32) if dtype == np.float32 else
+           rng.integers(0, np.iinfo(dtype).max, (size[1], size[0]), endpoint=True, dtype=dtype))
+    assert np.array_equal(fast(img).view(np.uint8), plain(img).view(np.uint8))
 
 
 @pytest.mark.parametrize("lens, framing, dtype, first", [
     ("wide", "fit", np.uint8, True), ("wide", "fit", np.uint16, True),
     ("bench", "same", np.uint8, False), ("bench", "same", np.uint16, False),
-    ("wide", "fit", np.float32, False)])
+    ("wide", "fit", np.float32, True), ("bench", "same", np.float32, False)])
 def test_gathers_first_change_no_byte(device, monkeypatch, lens, framing, dtype, first):
-    """x86 AVX2, uint8 and uint16 grey (-DGATHER_FIRST, x86/rows.cl): the gathers
-    tried before the row windows give the bytes of the windows first.  The engine
-    builds it where fewer than PAIRS_MIN_WINDOW_SHARE of the interior groups fit a
-    row window (framed to fit on the wide lens; framed `same` on the bench lens they
-    all do); float32 grey has no gathers."""
+    """x86 AVX2, one-channel (-DGATHER_FIRST, x86/rows.cl): the gathers (float32
+    grey: the pair loads) tried before the row windows give the bytes of the windows
+    first.  The engine builds it where fewer than PAIRS_MIN_WINDOW_SHARE of the
+    interior groups fit a row window (framed to fit on the wide lens; framed `same`
+    on the bench lens they all do)."""
     from unbend.workflows.bench_lenses import suite_calibration
 
     size = (640, 480)
@@ -1165,8 +1164,8 @@ def test_gathers_first_change_no_byte(device, monkeypatch, lens, framing, dtype,
     # an explicit step count: no lattice search (the choice reads the engine's own maps)
     kw = dict(channels=1, dtype=dtype, framing=framing, refine=2, device=device)
     built = Undistorter(cal, **kw)
-    if "gather" not in built.features and dtype != np.float32:
-        pytest.skip("the gathers are for x86 AVX2 CPU devices")
+    if not {"gather", "pair_loads"} & set(built.features):
+        pytest.skip("the gathers and pair loads are for x86 AVX2 CPU devices")
     assert ("gather_first" in built.features) == first, (built.features, built.window_share)
     assert ("-DGATHER_FIRST=1" in built._image_options) == first
     assert (built.window_share < engine_mod.PAIRS_MIN_WINDOW_SHARE) == (framing == "fit")
@@ -1178,9 +1177,10 @@ def test_gathers_first_change_no_byte(device, monkeypatch, lens, framing, dtype,
             ctx, src, [o for o in opts if "GATHER_FIRST" not in o]))
         plain = Undistorter(cal, **kw)
     assert set(built.features) - set(plain.features) == {"gather_first"}
-    img = np.random.default_rng(29).integers(0, np.iinfo(dtype).max, (size[1], size[0]),
-                                             endpoint=True, dtype=dtype)
-    assert np.array_equal(built(img), plain(img))
+    rng = np.random.default_rng(29)
+    img = (rng.random((size[1], size[0]), dtype=np.float32) if dtype == np.float32 else
+           rng.integers(0, np.iinfo(dtype).max, (size[1], size[0]), endpoint=True, dtype=dtype))
+    assert np.array_equal(built(img).view(np.uint8), plain(img).view(np.uint8))
 
 
 def _opencv_fisheye_zoomed_out(size):

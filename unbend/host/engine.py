@@ -377,21 +377,15 @@ def _model_key(m) -> str:
 
 
 #: x86 AVX2 group pairs (kernels/x86/rows.cl x86_pair: two interior 8-pixel groups
-#: sampled together where both fit a row window) pay off only where most groups fit:
-#: elsewhere both groups' preparation is thrown away and each is sampled alone.
-#: Measured (kernel, same process, against -DNO_GROUP_PAIRS; in brackets the share of
-#: interior groups that fit, window_share): framed to fit, the suite's wide lens (31 %),
-#: its Kannala-Brandt lens (13 %), a 122-degree lens (12 %) and a 190-degree fisheye,
-#: uint8, uint16 and float32 grey 0.90-1.01x (median 0.96x) at 640x480; framed
-#: `same` (94-99 %) 1.12-1.20x; the division lens framed to fit at 1280x960 (81 %)
-#: 1.02-1.04x.  One-channel engines build them only where at least this share fits
-#: (uint8 RGBA's pairs take no window and stay): framed to fit (shares 0.12-0.35), the
-#: grey kernels 0.99-1.13x (median 1.05x) the speed of the same engines with the pairs,
-#: on six suite lens and size cases and three real lenses (docs/performance-lenses.md).
-#: Below it uint8 and uint16 grey keep the pairs, with both groups' taps gathered before
-#: the windows' tests (x86/rows.cl X86_GATHER_PAIR, -DGATHER_FIRST): 1.08-1.24x the
-#: kernel without the pairs on the same cases (Zen 2); float32 grey, gathered, 0.82-0.99x,
-#: builds without them.
+#: sampled together) order their taps by the share of interior groups that fit a row
+#: window (window_share, measured on the engine's own maps).  At least this share: the
+#: windows first, and the gathered pairs (float32 grey: pair-loaded) where a pair misses
+#: them.  Below it (framed to fit, a wide lens's or fisheye's rows slant across the 8
+#: lanes): the gathers first (-DGATHER_FIRST).  Window pairs alone paid off only where most
+#: groups fit (framed to fit, against -DNO_GROUP_PAIRS, 0.90-1.01x at 640x480; framed `same`
+#: 1.12-1.20x), so frames below the share were built without pairs; with the gathered pairs
+#: they keep them: 1.08-1.38x the kernel without the pairs, framed to fit on the suite's
+#: wide and fisheye lenses and three real lenses (Zen 2, docs/performance-lenses.md).
 PAIRS_MIN_WINDOW_SHARE = 0.5
 
 
@@ -814,11 +808,10 @@ class Undistorter:
         on the x86 add-ons, from the share of its interior groups that fit a row window
         (``window_share``, measured on the engine's own maps, ``maps()``).  At least
         PAIRS_MIN_WINDOW_SHARE: none (the pairs with their windows first, the gathered
-        pairs where a pair misses them).  Fewer: "-DGATHER_FIRST=1" for uint8 and uint16
-        grey (both groups' gathers before the windows' tests), "-DNO_GROUP_PAIRS=1" for
-        float32 grey (which has no gathers).  Where the maps program has no pairs
-        (16-lane coordinates), uint16 grey takes the gathers first (x86/rows.cl;
-        measured on Zen 2, docs/performance-lenses.md)."""
+        pairs where a pair misses them).  Fewer: "-DGATHER_FIRST=1" (both groups'
+        gathers, float32 grey's pair loads, before the windows' tests).  Where the maps
+        program has no pairs (16-lane coordinates), uint16 grey takes the gathers first
+        (x86/rows.cl; measured on Zen 2, docs/performance-lenses.md)."""
         self.window_share = None
         if not (self.addons and self.vector_width == 8 and self.plan.channels == 1
                 and self.interpolation == "bilinear"):
@@ -835,9 +828,9 @@ class Undistorter:
         self.window_share = window_share(*maps())
         if self.window_share >= PAIRS_MIN_WINDOW_SHARE:
             return []
-        # few groups fit: uint8 and uint16 grey keep the pairs with the gathers tried
-        # first (x86/rows.cl X86_GATHER_PAIR), float32 grey samples one group at a time
-        return ["-DNO_GROUP_PAIRS=1"] if self.dtype == np.float32 else ["-DGATHER_FIRST=1"]
+        # few groups fit: the pairs with the gathers (float32: the pair loads) tried
+        # first (x86/rows.cl X86_GATHER_PAIR)
+        return ["-DGATHER_FIRST=1"]
 
     def _build_maps(self):
         """The engine's own maps, during an image build (under _fix_format's lock, or

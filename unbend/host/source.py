@@ -94,13 +94,18 @@ FEATURES = {
                                 "(the ray at its angle alpha) take each pixel's own "
                                 "position (-DKINK_RAYS; refine='auto' builds it where the "
                                 "kink alone holds a layout back)"),
-    "gather_first": (1048576, None, "x86 AVX2 bilinear, uint8 and uint16 grey: the gathers tried "
+    "gather_first": (1048576, None, "x86 AVX2 bilinear, one-channel: the gathers (float32: the "
+                                    "pair loads) tried "
                                     "before the row windows (-DGATHER_FIRST; the engine builds "
                                     "it where few groups fit a window, and for uint16 "
                                     "without the group pairs)"),
-    "gather_pairs": (2097152, "NO_GATHER_PAIRS", "x86 AVX2 bilinear, uint8 and uint16 grey: two "
-                                                 "interior groups whose taps are gathered sampled "
-                                                 "at once, their dependency chains interleaved"),
+    "gather_pairs": (2097152, "NO_GATHER_PAIRS", "x86 AVX2 bilinear, one-channel: two interior "
+                                                 "groups whose taps are gathered (uint8, uint16) "
+                                                 "or pair-loaded (float32) sampled at once, their "
+                                                 "dependency chains interleaved"),
+    "pair_loads": (4194304, "NO_GATHER", "x86 bilinear, float32 grey: the taps of interior groups "
+                                         "the row windows miss as one 8-byte load per lane and "
+                                         "row"),
 }
 
 

@@ -272,6 +272,31 @@ INLINE int x86_gather_taps_c1(__global const pix_t *restrict src, const int W, c
 }
 #define X86_GATHER_TAPS 1
 #endif
+#if DTYPE == 2 && CHANNELS == 1 && VW == 8 && defined(X86_WINDOW_TAPS_C1) && !defined(NO_GATHER)
+/* float32 grey: the taps of interior lanes the row windows miss as one 8-byte load
+ * of each lane's pair per row (cx <= W - 2 there), the pairs split into taps a and b
+ * by shuffles, instead of one 4-byte load and lane insert per tap (the portable
+ * loads); float32 has no gathers (vgatherdps measured slower).  The same values.
+ * Measured on Zen 2 (kernel, same process, one group at a time): 1.05-1.11x framed to
+ * fit (a real 190-degree fisheye, the suite's wide and Kannala-Brandt lenses); with
+ * the pairs (X86_GATHER_PAIR) see there.  -DNO_GATHER: the portable loads. */
+INLINE void x86_pairload_taps_c1(__global const pix_t *restrict src, const int W,
+                                 const vi cx, const vi y0,
+                                 vf *A0_0, vf *B0_0, vf *A1_0, vf *B1_0)
+{
+    typedef struct __attribute__((packed, aligned(4))) { float2 v; } f64_unaligned;
+    const vi I0 = y0 * W + cx;
+#define P2(i) (((__global const f64_unaligned *)(src + LANE(I0, i)))->v)
+#define Q2(i) (((__global const f64_unaligned *)(src + LANE(I0, i) + W))->v)
+    const float16 r0 = (float16)(P2(0), P2(1), P2(2), P2(3), P2(4), P2(5), P2(6), P2(7));
+    const float16 r1 = (float16)(Q2(0), Q2(1), Q2(2), Q2(3), Q2(4), Q2(5), Q2(6), Q2(7));
+#undef P2
+#undef Q2
+    *A0_0 = r0.even; *B0_0 = r0.odd;
+    *A1_0 = r1.even; *B1_0 = r1.odd;
+}
+#define X86_PAIRLOAD_TAPS 1
+#endif
 #ifdef X86_WINDOW_TAPS_C1
 /* one-channel interior lanes: the row window's test, then its taps (0: the
  * gathers where they apply, else the per-lane loads) */
@@ -281,7 +306,7 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
 {
     ROW_WINDOW_VARS_K()
     PREFETCH_AHEAD(wxlo, wylo, W);
-#if defined(GATHER_FIRST) && defined(X86_GATHER_TAPS)
+#if defined(GATHER_FIRST) && (defined(X86_GATHER_TAPS) || defined(X86_PAIRLOAD_TAPS))
     /* -DGATHER_FIRST: the gathers before the row windows, whose tests (lane extracts,
      * compares and a branch the slanted rows of a frame framed to fit mispredict) cost
      * about what they save where few groups fit.  The same taps, so the same bytes.
@@ -291,9 +316,17 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
      * window share 0.31), 1.05x (Kannala-Brandt, 0.13), 0.99x (a 122-degree lens at
      * 640x480, 0.12), framed `same` (shares 0.92-1.0) 0.98-1.02x.  The engine builds it
      * for uint8 and uint16 grey below PAIRS_MIN_WINDOW_SHARE (where x86_pair takes it
-     * too: X86_GATHER_PAIR), and for uint16 grey without the group pairs. */
+     * too: X86_GATHER_PAIR), and for uint16 grey without the group pairs.  float32
+     * grey: its pair loads (x86_pairload_taps_c1) the same way. */
+#ifdef X86_GATHER_TAPS
     if (interior && x86_gather_taps_c1(src, W, H, cx, y0, A0_0, B0_0, A1_0, B1_0))
         return 1;
+#else
+    if (interior) {
+        x86_pairload_taps_c1(src, W, cx, y0, A0_0, B0_0, A1_0, B1_0);
+        return 1;
+    }
+#endif
 #define X86_GATHER_FIRST 1
 #endif
 #ifdef X86_SHORT_WINDOW
@@ -305,6 +338,11 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
     if (!ROW_WINDOW_FITS_K(, 14u, 16)) {
 #ifdef X86_GATHER_TAPS
         return interior && x86_gather_taps_c1(src, W, H, cx, y0, A0_0, B0_0, A1_0, B1_0);
+#elif defined(X86_PAIRLOAD_TAPS)
+        if (!interior)
+            return 0;
+        x86_pairload_taps_c1(src, W, cx, y0, A0_0, B0_0, A1_0, B1_0);
+        return 1;
 #else
         return 0;
 #endif
@@ -569,10 +607,18 @@ INLINE void x86_store_c3(__global pix_t *restrict q, const vpix R, const vpix G,
         const vf bot = a1 + wx##k * (b1 - a1);                                              \
         ((__global vpix_u *)q##k)->v = PAIR_OUT(top + wy##k * (bot - top));                 \
     }
-#if defined(X86_GATHER_TAPS) && !defined(NO_GATHER_PAIRS)
-/* The gathered pairs (uint8 and uint16 grey): both groups' taps by the gathers
- * (x86_gather_loads_c1), their lerps and stores in one block, where every lane of
- * both groups can gather; else 0 and each group on its own.  With -DGATHER_FIRST
+#if defined(X86_GATHER_TAPS)
+#define X86_PAIR_LOADS x86_gather_loads_c1
+#define X86_PAIR_OK X86_GATHER_OK
+#elif defined(X86_PAIRLOAD_TAPS)
+#define X86_PAIR_LOADS x86_pairload_taps_c1
+#define X86_PAIR_OK(cx, y0) 1
+#endif
+#if defined(X86_PAIR_LOADS) && !defined(NO_GATHER_PAIRS)
+/* The gathered pairs: both groups' taps by the gathers (uint8 and uint16 grey,
+ * x86_gather_loads_c1) or the pair loads (float32 grey, x86_pairload_taps_c1), their
+ * lerps and stores in one block, where every lane of both groups can gather (uint8:
+ * its words inside the frame); else 0 and each group on its own.  With -DGATHER_FIRST
  * before the windows' tests, else where a pair misses the windows.  The same taps
  * and float operations as one group at a time, so the same bytes.  Measured on Zen 2
  * (kernel, same process, 1280x960 unless named): framed to fit, where a third or
@@ -580,12 +626,15 @@ INLINE void x86_store_c3(__global pix_t *restrict q, const vpix R, const vpix G,
  * first-order gains; real 122-degree and two fisheye lenses at their own sizes,
  * 640x480 to 640x720), 1.08-1.24x the kernel without the pairs; where most fit
  * (framed `same`), 0.98-1.03x, and 1.02-1.07x on the division lens framed to fit
- * (share 0.81).  -DNO_GATHER_PAIRS: none. */
+ * (share 0.81).  float32 grey, against the per-lane loads without the pairs: framed to
+ * fit (shares 0.13-0.35), the pair loads first 1.23-1.38x (the windows first
+ * 1.23-1.24x); framed `same` (0.92-1.0) and the division lens framed to fit (0.81),
+ * 1.04-1.11x.  -DNO_GATHER_PAIRS: none. */
 #define X86_GATHER_PAIR                                                                     \
-    if (X86_GATHER_OK(cx0, y00) & X86_GATHER_OK(cx1, y01)) {                             \
+    if (X86_PAIR_OK(cx0, y00) & X86_PAIR_OK(cx1, y01)) {                             \
         vf a00, b00, a10, b10, a01, b01, a11, b11;                                       \
-        x86_gather_loads_c1(src, W, cx0, y00, &a00, &b00, &a10, &b10);                   \
-        x86_gather_loads_c1(src, W, cx1, y01, &a01, &b01, &a11, &b11);                   \
+        X86_PAIR_LOADS(src, W, cx0, y00, &a00, &b00, &a10, &b10);                   \
+        X86_PAIR_LOADS(src, W, cx1, y01, &a01, &b01, &a11, &b11);                   \
         const vf top0 = a00 + wx0 * (b00 - a00), bot0 = a10 + wx0 * (b10 - a10);         \
         const vf top1 = a01 + wx1 * (b01 - a01), bot1 = a11 + wx1 * (b11 - a11);         \
         ((__global vpix_u *)q0)->v = PAIR_OUT(top0 + wy0 * (bot0 - top0));               \

@@ -1115,12 +1115,17 @@ def test_prefetch_changes_no_byte(device, monkeypatch, channels):
     assert np.array_equal(fast(img), plain(img))
 
 
-@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
-def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
+@pytest.mark.parametrize("dtype, taps", [(np.uint8, None), (np.uint16, None),
+                                         (np.float32, None), (np.uint8, "GATHER_TAPS"),
+                                         (np.uint16, "GATHER_TAPS"), (np.uint8, "SCALAR_TAPS"),
+                                         (np.uint16, "SCALAR_TAPS")])
+def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype, taps):
     """x86 AVX2, one-channel: the taps of interior groups the row windows miss,
     gathered (uint8 and uint16 grey: x86/rows.cl x86_gather_taps_c1, vpgatherdd)
     or pair-loaded (float32 grey: x86_pairload_taps_c1, one 8-byte load per lane and
-    row), give the bytes of the per-lane loads (-DNO_GATHER), on the wide lens framed to
+    row), give the bytes of the per-lane loads (-DNO_GATHER), with the gathers as the
+    device's CPU takes them and forced each way (-DGATHER_TAPS: vpgatherdd;
+    -DSCALAR_TAPS: one 2- or 4-byte load per lane and row), on the wide lens framed to
     fit, where many groups' rows slant across their 8 lanes (checked here on
     the engine's own maps: more than a tenth of the interior groups miss the
     windows), and on full-range noise."""
@@ -1130,9 +1135,13 @@ def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
     cal = suite_calibration("wide", size)
     # an explicit step count: the closed form at every pixel, no lattice search (the
     # sampler is the same; positions only need to be the kernel's own here)
-    fast = Undistorter(cal, channels=1, dtype=dtype, framing="fit", refine=2, device=device)
+    kw = dict(channels=1, dtype=dtype, framing="fit", refine=2, device=device)
+    fast = (_built_with(monkeypatch, f"-D{taps}=1", cal, **kw) if taps else
+            Undistorter(cal, **kw))
     feature = "pair_loads" if dtype == np.float32 else "gather"
     require_feature(fast, feature)
+    if taps:
+        assert ("scalar_taps" in fast.features) == (taps == "SCALAR_TAPS")
     mx, my = fast.maps()
     interior, window = engine_mod.window_groups(mx, my)
     assert (interior & ~window).sum() > 0.1 * interior.sum()
@@ -1140,7 +1149,8 @@ def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype):
                         framing="fit", refine=2, device=device)
     # (the gathers first and the gathered pairs, where the engine builds them, go with
     # the gathers)
-    assert set(fast.features) - set(plain.features) - {"gather_first", "gather_pairs"} == {feature}
+    assert set(fast.features) - set(plain.features) - {"gather_first", "gather_pairs",
+                                                       "scalar_taps"} == {feature}
     rng = np.random.default_rng(23)
     img = (rng.random((size[1], size[0]), dtype=np.float32) if dtype == np.float32 else
            rng.integers(0, np.iinfo(dtype).max, (size[1], size[0]), endpoint=True, dtype=dtype))

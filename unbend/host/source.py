@@ -84,7 +84,8 @@ FEATURES = {
     "prefetch": (65536, "NO_PREFETCH", "x86 bilinear sampler: each interior group prefetches the "
                                        "source line PREFETCH_ROWS rows below its taps"),
     "gather": (131072, "NO_GATHER", "x86 AVX2 bilinear, uint8 and uint16 grey: the taps of interior "
-                                    "groups the row windows miss by vpgatherdd"),
+                                    "groups the row windows miss by vpgatherdd (with "
+                                    "scalar_taps: by one load per lane and row)"),
     "block_skip": (262144, None, "the row lattice's blocks whose source positions all lie "
                                  "outside the image on one side stored as the constant border "
                                  "without their positions (-DBLOCK_SKIP; the engine builds it "
@@ -106,6 +107,9 @@ FEATURES = {
     "pair_loads": (4194304, "NO_GATHER", "x86 bilinear, float32 grey: the taps of interior groups "
                                          "the row windows miss as one 8-byte load per lane and "
                                          "row"),
+    "scalar_taps": (8388608, None, "x86 AVX2 bilinear, uint8 and uint16 grey, AMD Zen 1 and 2 "
+                                   "(microcoded vpgatherdd): the gathered taps as one 2- or "
+                                   "4-byte load per lane and row (-DGATHER_TAPS: the gathers)"),
 }
 
 

@@ -381,6 +381,12 @@ __kernel void maps(__global float *restrict map_x, __global float *restrict map_
 #define FEATURE_GATHER_FIRST 0
 #endif
 
+#if defined(X86_SCALAR_TAPS) && defined(X86_GATHER_TAPS)
+#define FEATURE_SCALAR_TAPS 8388608
+#else
+#define FEATURE_SCALAR_TAPS 0
+#endif
+
 #ifdef X86_PAIRLOAD_TAPS
 #define FEATURE_PAIR_LOADS 4194304
 #else
@@ -408,5 +414,5 @@ __kernel void features(__global int *out)
              FEATURE_LATTICE_DENSE | FEATURE_GROUP_PAIRS | FEATURE_LATTICE_QUAD |
              FEATURE_PREFETCH | FEATURE_GATHER | FEATURE_BLOCK_SKIP |
              FEATURE_KINK_EXACT | FEATURE_GATHER_FIRST | FEATURE_GATHER_PAIRS |
-             FEATURE_PAIR_LOADS;
+             FEATURE_PAIR_LOADS | FEATURE_SCALAR_TAPS;
 }

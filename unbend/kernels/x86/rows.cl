@@ -236,7 +236,15 @@ INLINE void x86_short_taps_c1(__global const pix_t *restrict src, const int W, c
  * grey 1.03-1.06x; float32
  * grey, one gather per tap or one 64-bit word per lane and row, 0.88-0.99x, so it
  * keeps the per-lane loads.  -DNO_GATHER: the per-lane loads. */
-#if DTYPE == 0
+#if (defined(__znver1__) || defined(__znver2__) || defined(SCALAR_TAPS)) && !defined(GATHER_TAPS)
+/* AMD Zen 1 and Zen 2, whose vpgatherdd is microcoded (about 16 cycles a gather on this
+ * Zen 2, 4 chains): each lane's pair of taps per row by one 2-byte (uint8) or 4-byte
+ * (uint16) load instead (cx <= W - 2 at interior lanes, so inside the frame), the
+ * pairs split by shuffles.  The same values.  -DSCALAR_TAPS / -DGATHER_TAPS force one
+ * or the other. */
+#define X86_SCALAR_TAPS 1
+#endif
+#if DTYPE == 0 && !defined(X86_SCALAR_TAPS)
 /* whether the gathers apply to interior lanes at columns cx, rows y0: every lane's
  * bottom word inside the frame */
 #define X86_GATHER_OK(cx, y0) ALL_LANES((y0) * W + (cx) + W <= W * H - 4)
@@ -249,7 +257,29 @@ INLINE void x86_gather_loads_c1(__global const pix_t *restrict src, const int W,
 {
     const vi I0 = y0 * W + cx, I1 = I0 + W;
     const int *p = (const int *)(size_t)src;
-#if DTYPE == 0
+#if defined(X86_SCALAR_TAPS) && DTYPE == 0
+    typedef struct __attribute__((packed)) { ushort v; } u16_unaligned;
+#define T2(I, i) (((__global const u16_unaligned *)(src + LANE(I, i)))->v)
+    const uchar16 r0 = as_uchar16((ushort8)(T2(I0, 0), T2(I0, 1), T2(I0, 2), T2(I0, 3),
+                                            T2(I0, 4), T2(I0, 5), T2(I0, 6), T2(I0, 7)));
+    const uchar16 r1 = as_uchar16((ushort8)(T2(I1, 0), T2(I1, 1), T2(I1, 2), T2(I1, 3),
+                                            T2(I1, 4), T2(I1, 5), T2(I1, 6), T2(I1, 7)));
+#undef T2
+    *A0_0 = TO_F(convert_int8(r0.even)); *B0_0 = TO_F(convert_int8(r0.odd));
+    *A1_0 = TO_F(convert_int8(r1.even)); *B1_0 = TO_F(convert_int8(r1.odd));
+    (void)p;
+#elif defined(X86_SCALAR_TAPS)
+    typedef struct __attribute__((packed, aligned(2))) { uint v; } u32_unaligned;
+#define T4(I, i) (((__global const u32_unaligned *)(src + LANE(I, i)))->v)
+    const ushort16 r0 = as_ushort16((uint8)(T4(I0, 0), T4(I0, 1), T4(I0, 2), T4(I0, 3),
+                                            T4(I0, 4), T4(I0, 5), T4(I0, 6), T4(I0, 7)));
+    const ushort16 r1 = as_ushort16((uint8)(T4(I1, 0), T4(I1, 1), T4(I1, 2), T4(I1, 3),
+                                            T4(I1, 4), T4(I1, 5), T4(I1, 6), T4(I1, 7)));
+#undef T4
+    *A0_0 = TO_F(convert_int8(r0.even)); *B0_0 = TO_F(convert_int8(r0.odd));
+    *A1_0 = TO_F(convert_int8(r1.even)); *B1_0 = TO_F(convert_int8(r1.odd));
+    (void)p;
+#elif DTYPE == 0
     const vi P0 = __builtin_ia32_gatherd_d256((vi)(0), p, I0, (vi)(-1), 1);
     const vi P1 = __builtin_ia32_gatherd_d256((vi)(0), p, I1, (vi)(-1), 1);
     *A0_0 = TO_F(P0 & 0xFF); *B0_0 = TO_F((P0 >> 8) & 0xFF);

@@ -240,7 +240,10 @@ INLINE void x86_short_taps_c1(__global const pix_t *restrict src, const int W, c
 /* AMD Zen 1 and Zen 2, whose vpgatherdd is microcoded (about 16 cycles a gather on this
  * Zen 2, 4 chains): each lane's pair of taps per row by one 2-byte (uint8) or 4-byte
  * (uint16) load instead (cx <= W - 2 at interior lanes, so inside the frame), the
- * pairs split by shuffles.  The same values.  -DSCALAR_TAPS / -DGATHER_TAPS force one
+ * pairs split by shuffles.  The same values.  Measured on Zen 2 (kernel, same process,
+ * against the gathers): framed to fit (window shares 0.13-0.35) uint8 grey 1.06-1.08x,
+ * uint16 1.04-1.07x; where most groups fit 1.01-1.03x.  Other CPUs keep vpgatherdd
+ * (1.03-1.06x the per-lane loads on Zen 3).  -DSCALAR_TAPS / -DGATHER_TAPS force one
  * or the other. */
 #define X86_SCALAR_TAPS 1
 #endif

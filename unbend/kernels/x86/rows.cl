@@ -235,7 +235,7 @@ INLINE void x86_short_taps_c1(__global const pix_t *restrict src, const int W, c
  * 190-degree fisheye, the suite's Kannala-Brandt and wide lenses): uint8 and uint16
  * grey 1.03-1.06x; float32
  * grey, one gather per tap or one 64-bit word per lane and row, 0.88-0.99x, so it
- * keeps the per-lane loads.  -DNO_GATHER: the per-lane loads. */
+ * has none (its pair loads below).  -DNO_GATHER: the per-lane loads. */
 #if (defined(__znver1__) || defined(__znver2__) || defined(SCALAR_TAPS)) && !defined(GATHER_TAPS)
 /* AMD Zen 1 and Zen 2, whose vpgatherdd is microcoded (about 16 cycles a gather on this
  * Zen 2, 4 chains): each lane's pair of taps per row by one 2-byte (uint8) or 4-byte
@@ -260,25 +260,23 @@ INLINE void x86_gather_loads_c1(__global const pix_t *restrict src, const int W,
 {
     const vi I0 = y0 * W + cx, I1 = I0 + W;
     const int *p = (const int *)(size_t)src;
-#if defined(X86_SCALAR_TAPS) && DTYPE == 0
-    typedef struct __attribute__((packed)) { ushort v; } u16_unaligned;
-#define T2(I, i) (((__global const u16_unaligned *)(src + LANE(I, i)))->v)
-    const uchar16 r0 = as_uchar16((ushort8)(T2(I0, 0), T2(I0, 1), T2(I0, 2), T2(I0, 3),
-                                            T2(I0, 4), T2(I0, 5), T2(I0, 6), T2(I0, 7)));
-    const uchar16 r1 = as_uchar16((ushort8)(T2(I1, 0), T2(I1, 1), T2(I1, 2), T2(I1, 3),
-                                            T2(I1, 4), T2(I1, 5), T2(I1, 6), T2(I1, 7)));
-#undef T2
-    *A0_0 = TO_F(convert_int8(r0.even)); *B0_0 = TO_F(convert_int8(r0.odd));
-    *A1_0 = TO_F(convert_int8(r1.even)); *B1_0 = TO_F(convert_int8(r1.odd));
-    (void)p;
-#elif defined(X86_SCALAR_TAPS)
-    typedef struct __attribute__((packed, aligned(2))) { uint v; } u32_unaligned;
-#define T4(I, i) (((__global const u32_unaligned *)(src + LANE(I, i)))->v)
-    const ushort16 r0 = as_ushort16((uint8)(T4(I0, 0), T4(I0, 1), T4(I0, 2), T4(I0, 3),
-                                            T4(I0, 4), T4(I0, 5), T4(I0, 6), T4(I0, 7)));
-    const ushort16 r1 = as_ushort16((uint8)(T4(I1, 0), T4(I1, 1), T4(I1, 2), T4(I1, 3),
-                                            T4(I1, 4), T4(I1, 5), T4(I1, 6), T4(I1, 7)));
-#undef T4
+#if defined(X86_SCALAR_TAPS)
+#if DTYPE == 0
+    typedef struct __attribute__((packed)) { ushort v; } word_t;      /* a uint8 pair */
+    typedef uchar16 taps_t;
+#define SCALAR_WORDS(...) as_uchar16((ushort8)(__VA_ARGS__))
+#else
+    typedef struct __attribute__((packed, aligned(2))) { uint v; } word_t;   /* uint16 */
+    typedef ushort16 taps_t;
+#define SCALAR_WORDS(...) as_ushort16((uint8)(__VA_ARGS__))
+#endif
+#define SCALAR_T(I, i) (((__global const word_t *)(src + LANE(I, i)))->v)
+#define SCALAR_ROW(I) SCALAR_WORDS(SCALAR_T(I, 0), SCALAR_T(I, 1), SCALAR_T(I, 2), SCALAR_T(I, 3), \
+                                   SCALAR_T(I, 4), SCALAR_T(I, 5), SCALAR_T(I, 6), SCALAR_T(I, 7))
+    const taps_t r0 = SCALAR_ROW(I0), r1 = SCALAR_ROW(I1);
+#undef SCALAR_ROW
+#undef SCALAR_T
+#undef SCALAR_WORDS
     *A0_0 = TO_F(convert_int8(r0.even)); *B0_0 = TO_F(convert_int8(r0.odd));
     *A1_0 = TO_F(convert_int8(r1.even)); *B1_0 = TO_F(convert_int8(r1.odd));
     (void)p;
@@ -663,11 +661,11 @@ INLINE void x86_store_c3(__global pix_t *restrict q, const vpix R, const vpix G,
  * fit (shares 0.13-0.35), the pair loads first 1.23-1.38x (the windows first
  * 1.23-1.24x); framed `same` (0.92-1.0) and the division lens framed to fit (0.81),
  * 1.04-1.11x.  -DNO_GATHER_PAIRS: none. */
-#define X86_GATHER_PAIR                                                                     \
-    if (X86_PAIR_OK(cx0, y00) & X86_PAIR_OK(cx1, y01)) {                             \
+#define X86_GATHER_PAIR                                                                  \
+    if (X86_PAIR_OK(cx0, y00) & X86_PAIR_OK(cx1, y01)) {                                 \
         vf a00, b00, a10, b10, a01, b01, a11, b11;                                       \
-        X86_PAIR_LOADS(src, W, cx0, y00, &a00, &b00, &a10, &b10);                   \
-        X86_PAIR_LOADS(src, W, cx1, y01, &a01, &b01, &a11, &b11);                   \
+        X86_PAIR_LOADS(src, W, cx0, y00, &a00, &b00, &a10, &b10);                        \
+        X86_PAIR_LOADS(src, W, cx1, y01, &a01, &b01, &a11, &b11);                        \
         const vf top0 = a00 + wx0 * (b00 - a00), bot0 = a10 + wx0 * (b10 - a10);         \
         const vf top1 = a01 + wx1 * (b01 - a01), bot1 = a11 + wx1 * (b11 - a11);         \
         ((__global vpix_u *)q0)->v = PAIR_OUT(top0 + wy0 * (bot0 - top0));               \

@@ -821,8 +821,9 @@ class Undistorter:
         # the pairs (16-lane coordinates on AVX-512, no floor instruction), this
         # engine's image program does not either, and the share would be unused
         if "group_pairs" not in self._maps_features():
-            # no pairs: the gathers before the row windows for uint16 grey (x86/rows.cl
-            # -DGATHER_FIRST; float32 grey has no gathers)
+            # no pairs: the gathers before the row windows for uint16 grey, where they
+            # measured faster one group at a time (x86/rows.cl -DGATHER_FIRST; uint8 and
+            # float32 grey keep the windows first there)
             return ["-DGATHER_FIRST=1"] if self.dtype == np.uint16 else []
         # a build: under _fix_format's lock, or in the constructor
         self.window_share = window_share(*maps())

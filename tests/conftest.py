@@ -13,6 +13,11 @@ import os
 
 import pytest
 
+# refine='auto''s disk cache (unbend.host.autocache) is off for the suite: tests that
+# reset the in-process choices expect them made afresh, and nothing is written to the
+# user's cache directory; tests/test_autocache.py turns it on in a temporary directory
+os.environ["UNBEND_NO_CACHE"] = "1"
+
 
 def _available_devices():
     """``([(index, label), ...], reason_if_none)``."""

@@ -28,10 +28,15 @@ def run(args) -> int:
                     d["kernel"] = kernel_paths(d["index"])
                 except Exception as e:  # noqa: BLE001 - a device whose build fails is still listed
                     d["kernel"] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}
+    from ..host import autocache
+
+    cache = {"dir": str(autocache.cache_dir()), "enabled": autocache.enabled()}
     if args.json:
-        print_json({"unbend": __version__, "devices": devices})
+        print_json({"unbend": __version__, "devices": devices, "auto_cache": cache})
         return 0
     print(f"unbend {__version__}")
+    print(f"  refine='auto' choices cached in {cache['dir']}"
+          + ("" if cache["enabled"] else " (off: UNBEND_NO_CACHE)"))
     for d in devices:
         if not d.get("device"):   # a platform that lists no usable device
             print(f"  [{d['index']}] {d['platform']}: {d.get('error') or 'no usable device'} "

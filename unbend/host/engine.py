@@ -52,6 +52,7 @@ from ..calib.inverse import fit_inverses, refine_newton
 from ..calib.reference import (CHECK_PIXELS, frame_stride, invert, kink_blocks, lattice_maps,
                                output_positions)
 from ..errors import CalibrationError, ConvergenceError, ImageError, OpenCLError
+from . import autocache
 from .cache import get_program
 from .context import import_cl, is_pocl, resolve, shares_host_memory
 from .plan import (BORDERS, CHANNELS, DTYPES, MAX_REFINE, MAX_TERMS, UndistortPlan,  # noqa: F401
@@ -339,6 +340,31 @@ def aligned_empty(shape, dtype, align: int = _FRAME_ALIGN) -> np.ndarray:
     raw = np.empty(n + align, np.uint8)
     off = (-raw.__array_interface__["data"][0]) % align
     return raw[off:off + n].view(dt).reshape(shape)
+
+
+def _same_measure(a: dict, b) -> bool:
+    """Whether two mapping-error measures agree: the same counts, and errors within
+    1e-9 px (the float64 reference's Newton stops at 1e-10 px: its last bits follow
+    its start)."""
+    if not isinstance(b, dict) or set(a) != set(b):
+        return False
+    for k, v in a.items():
+        if isinstance(v, float):
+            w = b[k]
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not abs(v - w) <= 1e-9:
+                return False
+        elif b[k] != v or type(b[k]) is not type(v):
+            return False
+    return True
+
+
+def _known_auto_options() -> dict:
+    """Every build option refine='auto' may choose, mapped to itself (the lattice
+    layouts, the per-pixel fallbacks, the kink blocks): what the disk cache's
+    entries are checked against (host.autocache)."""
+    opts = {o for cand in LATTICE_CANDIDATES for o in cand}
+    opts |= {"-DNO_GAIN_LATTICE=1", "-DNO_LATTICE=1"} | {f"-DKINK_RAYS={m}" for m in (1, 2, 3)}
+    return {o: o for o in opts}
 
 
 def _warn_missed(best) -> None:
@@ -763,19 +789,25 @@ class Undistorter:
         #: (outside_block_share), where measured; -DBLOCK_SKIP where it is at least
         #: BLOCK_SKIP_MIN_SHARE
         self.block_skip_share = None
+        #: the closed-form inverse the plan started from (refine='auto' may take a
+        #: higher-order one)
+        self._start_inverse = self.inverse
         if self.opencv is not None:
             self.refine = 0
-            if plan.refine == "auto":
+            if plan.refine == "auto" and not self._auto_from_disk():
                 self._mapping_error = self._auto_direct_lattice()
+                self._auto_to_disk()
         elif plan.refine == "auto":
-            higher = bool(HIGHER_INVERSE) and plan.model_kind in HIGHER_INVERSE_KINDS
-            self.refine, self._mapping_error = self._auto_refine(warn=not higher)
-            if higher and self.refine > 0:
-                self._auto_higher_inverse()
-            if self.refine > 0:
-                self._auto_kink_rescue()
-            if higher:
-                _warn_missed((self.refine, self._mapping_error))
+            if not self._auto_from_disk():
+                higher = bool(HIGHER_INVERSE) and plan.model_kind in HIGHER_INVERSE_KINDS
+                self.refine, self._mapping_error = self._auto_refine(warn=not higher)
+                if higher and self.refine > 0:
+                    self._auto_higher_inverse()
+                if self.refine > 0:
+                    self._auto_kink_rescue()
+                if higher:
+                    _warn_missed((self.refine, self._mapping_error))
+                self._auto_to_disk()
         else:
             self.refine = int(plan.refine)
         self._maps_program = self._build(self.refine, image=False)
@@ -974,6 +1006,111 @@ class Undistorter:
         return (self.device.int_ptr, _model_key(self.forward), _model_key(self.inverse),
                 self.size, self.scale, _check_stride(self.size), self.vector_width,
                 self.pixels_per_item, self.addons)
+
+    # ------------------------------------------------ refine='auto' on disk
+    def _disk_key(self) -> dict:
+        """What refine='auto''s choice depends on (host.autocache): the code, the
+        device, the models, the frame, the framing and scale, the layout and the
+        engine's constants."""
+        dev = self.device
+        plat = dev.platform
+        models = {"forward": (self.opencv if self.opencv is not None else self.forward).to_dict(),
+                  "inverse": None if self.inverse is None else self.inverse.to_dict()}
+        consts = {k: repr(v) for k, v in sorted(globals().items())
+                  if k.isupper() and isinstance(v, (bool, int, float, str, tuple))}
+        return {"code": autocache.code_digest(),
+                "device": [plat.name.strip(), plat.version.strip(), dev.name.strip(),
+                           dev.vendor.strip(), dev.version.strip(), dev.driver_version.strip()],
+                "models": models, "size": list(self.size), "framing": self.framing,
+                "scale": float(self.scale), "kind": self.plan.model_kind,
+                "layout": [self.vector_width, self.pixels_per_item, bool(self.addons),
+                           _check_stride(self.size)],
+                "options": self.plan.build_options(0, self.vector_width, self.pixels_per_item,
+                                                   image=False),
+                "constants": consts}
+
+    def _disk_key_or_none(self):
+        try:
+            return self._disk_key()
+        except (AttributeError, TypeError, ValueError) as e:   # a model without a dict form
+            log.debug("auto cache: no key (%s)", e)
+            return None
+
+    def _auto_to_disk(self) -> None:
+        """Store refine='auto''s choice just made (host.autocache)."""
+        key = getattr(self, "_disk_key_value", None)
+        if key is None or not autocache.enabled():
+            return
+        inv = None
+        if self.inverse is not None and self.inverse != self._start_inverse:
+            inv = self.inverse.to_dict()
+        autocache.store(key, {"refine": int(self.refine), "options": list(self._extra_options),
+                              "inverse": inv, "mapping_error": self._mapping_error})
+
+    def _auto_from_disk(self) -> bool:
+        """refine='auto''s choice from the disk cache (host.autocache), taken only
+        where the program it names, built and measured now, gives the stored
+        mapping error exactly; False (the state untouched): choose afresh."""
+        if not autocache.enabled():
+            return False
+        key = self._disk_key_value = self._disk_key_or_none()
+        if key is None:
+            return False
+        with _auto_lock:
+            mem = self._auto_key() if self.opencv is None else self._direct_key()
+            if mem in _auto_cache:      # chosen in this process already: no disk
+                return False
+        hit = autocache.load(key)
+        if hit is None:
+            return False
+        where = str(autocache.entry_path(key))
+        saved = (self.plan, self.inverse, list(self._extra_options), getattr(self, "refine", 0),
+                 self._mapping_error)
+        try:
+            refine, options, inv, err = (hit.get("refine"), hit.get("options"), hit.get("inverse"),
+                                         hit.get("mapping_error"))
+            if isinstance(refine, bool) or not isinstance(refine, int) or \
+                    not 0 <= refine <= MAX_REFINE or not isinstance(options, list):
+                raise ValueError("refine or options out of range")
+            known = _known_auto_options()
+            if any(not isinstance(o, str) or o not in known for o in options):
+                raise ValueError("an option the engine does not choose")
+            # the engine's own strings, not the file's
+            options = [known[o] for o in options]
+            if inv is not None:
+                if self.inverse is None:
+                    raise ValueError("an inverse for a calibration without one")
+                from ..calib.calfile import FORMAT, calibration_from_dict
+                doc = {"format": FORMAT, "image_size": list(self.size),
+                       "forward": self.forward.to_dict(), "inverse": inv}
+                taken = calibration_from_dict(doc, source=where).inverse
+                self.plan = self.plan.with_inverse(taken)
+                self.inverse = taken
+            self._extra_options = options
+            self.refine = refine
+            if err is None:
+                if self.opencv is None or options:
+                    raise ValueError("no mapping error")
+                self._mapping_error = None
+                return True
+            if self.opencv is None:
+                # the reference as the choice measured it: Newton from the plan's inverse
+                _reference(self.forward, self._start_inverse, self.size, self.scale,
+                           _check_stride(self.size))
+            measured = self._measure(self._build(refine, image=False), refine)
+            if not _same_measure(measured, err):
+                raise ValueError(f"the program measures {measured.get('max_px')} px, the entry "
+                                 f"{err.get('max_px') if isinstance(err, dict) else err}")
+            self._mapping_error = measured
+            if self.opencv is None:
+                _warn_missed((self.refine, measured))
+            log.debug("refine='auto': the choice of %s (%d steps, %s)", where, refine, options)
+            return True
+        except (CalibrationError, ValueError, TypeError, AttributeError, OpenCLError) as e:
+            log.debug("auto cache: %s: not taken (%s)", where, e)
+            (self.plan, self.inverse, self._extra_options, self.refine,
+             self._mapping_error) = saved
+            return False
 
     def _auto_refine(self, warn: bool = True):
         """(refine, mapping error) chosen with the current plan's inverse (the
@@ -1178,6 +1315,10 @@ class Undistorter:
                 return r, err
         return below, None
 
+    def _direct_key(self):
+        return ("direct", self.device.int_ptr, repr(self.opencv.to_dict()), self.size,
+                _check_stride(self.size), self.vector_width, self.pixels_per_item, self.addons)
+
     def _auto_direct_lattice(self):
         """refine='auto' for an OpenCV calibration (no Newton steps): the
         source positions on the lattice (-DLATTICE_FULL, kernels/lattice.cl),
@@ -1188,8 +1329,7 @@ class Undistorter:
         asked)."""
         if not (self.pixels_per_item == 64 and self.size[0] % 64 == 0):
             return None
-        key = ("direct", self.device.int_ptr, repr(self.opencv.to_dict()), self.size,
-               _check_stride(self.size), self.vector_width, self.pixels_per_item, self.addons)
+        key = self._direct_key()
         with _auto_lock:
             hit = _auto_cache.get(key)
         if hit is None:

@@ -1,0 +1,158 @@
+"""refine='auto''s disk cache (unbend.host.autocache): an entry is written once,
+taken by a later engine only where its program measures the stored error, and an
+entry that is damaged or names what the engine would not choose is ignored and
+replaced."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from unbend.host import autocache
+from unbend.host import engine as engine_mod
+from unbend.host.engine import Undistorter
+from unbend.workflows.bench_lenses import suite_calibration
+
+SIZE = (640, 480)
+
+
+@pytest.fixture
+def disk(tmp_path, monkeypatch):
+    """The cache on, in a fresh directory; the in-process choices forgotten."""
+    monkeypatch.delenv("UNBEND_NO_CACHE", raising=False)
+    monkeypatch.setenv("UNBEND_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(engine_mod, "_auto_cache", {})
+    return tmp_path / "cache"
+
+
+def _fresh(monkeypatch):
+    """What a new process starts with: no choices in memory."""
+    monkeypatch.setattr(engine_mod, "_auto_cache", {})
+
+
+def _spy(monkeypatch):
+    """Counts refine='auto''s own searches."""
+    calls = []
+    real = Undistorter._auto_refine
+    real_direct = Undistorter._auto_direct_lattice
+
+    def refine(self, *a, **k):
+        calls.append("refine")
+        return real(self, *a, **k)
+
+    def direct(self, *a, **k):
+        calls.append("direct")
+        return real_direct(self, *a, **k)
+    monkeypatch.setattr(Undistorter, "_auto_refine", refine)
+    monkeypatch.setattr(Undistorter, "_auto_direct_lattice", direct)
+    return calls
+
+
+def _entries(d):
+    return sorted(d.glob("auto-*.json")) if d.exists() else []
+
+
+@pytest.mark.parametrize("lens,framing", [("wide", "fit"), ("opencv-fisheye", "same")])
+def test_a_later_engine_takes_the_stored_choice(device, disk, monkeypatch, lens, framing):
+    """The first engine chooses and writes one entry; an engine built later with no
+    choice in memory (a new process) runs no search, takes the same inverse, steps,
+    options and mapping error, and writes the same bytes."""
+    cal = suite_calibration(lens, SIZE)
+    first = Undistorter(cal, channels=1, dtype=np.uint8, framing=framing, device=device)
+    files = _entries(disk)
+    assert len(files) == 1, files
+    doc = json.loads(files[0].read_text())
+    assert doc["format"] == autocache.ENTRY_FORMAT
+    assert doc["value"]["refine"] == first.refine
+    assert doc["value"]["options"] == first._extra_options
+    if lens == "wide":
+        # the suite's wide lens takes a higher-order inverse: the entry holds it
+        assert first.inverse != cal.inverse_for(framing)
+        assert doc["value"]["inverse"] == first.inverse.to_dict()
+    _fresh(monkeypatch)
+    calls = _spy(monkeypatch)
+    again = Undistorter(cal, channels=1, dtype=np.uint8, framing=framing, device=device)
+    assert calls == []
+    assert again.refine == first.refine and again._extra_options == first._extra_options
+    assert again.inverse == first.inverse
+    assert again.mapping_error == first.mapping_error
+    img = np.random.default_rng(3).integers(0, 256, SIZE[::-1], dtype=np.uint8)
+    assert np.array_equal(first(img), again(img))
+    assert _entries(disk) == files
+
+
+def _damage(path, change):
+    doc = json.loads(path.read_text())
+    change(doc["value"])
+    path.write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize("change", [
+    lambda v: v.update(options=v["options"] + ["-DSOMETHING_ELSE=1"]),
+    lambda v: v.update(options=["-DLATTICE_ROWS=4 -DX=1"]),
+    lambda v: v["mapping_error"].update(max_px=v["mapping_error"]["max_px"] * 0.5),
+    lambda v: v.update(refine=v["refine"] - 1),
+    lambda v: v.update(refine="1"),
+    lambda v: v.update(inverse={"centre": [0, 0], "radial": ["nan"], "tangential": [],
+                                "gain": {"kind": "none"}}),
+    lambda v: v.update(inverse={"centre": [0, 0], "radial": [1e400], "tangential": [],
+                                "gain": {"kind": "none"}}),
+], ids=["unknown-option", "option-text", "error", "fewer-steps", "steps-text", "nan", "inf"])
+def test_a_damaged_entry_is_chosen_afresh_and_replaced(device, disk, monkeypatch, change):
+    cal = suite_calibration("wide", SIZE)
+    first = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=device)
+    (path,) = _entries(disk)
+    good = json.loads(path.read_text())
+    _damage(path, change)
+    _fresh(monkeypatch)
+    calls = _spy(monkeypatch)
+    again = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=device)
+    assert "refine" in calls                      # chosen afresh
+    assert again.refine == first.refine and again._extra_options == first._extra_options
+    assert again.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
+    assert json.loads(path.read_text())["value"]["options"] == good["value"]["options"]
+
+
+@pytest.mark.parametrize("text", ["", "{", "[]", '{"format": "unbend-auto-choice/1"}', "\x00\xff"])
+def test_an_unreadable_entry_is_ignored(device, disk, monkeypatch, text):
+    cal = suite_calibration("bench", SIZE)
+    Undistorter(cal, channels=1, dtype=np.uint8, device=device)
+    (path,) = _entries(disk)
+    path.write_bytes(text.encode("latin-1"))
+    _fresh(monkeypatch)
+    calls = _spy(monkeypatch)
+    u = Undistorter(cal, channels=1, dtype=np.uint8, device=device)
+    assert calls == ["refine"]
+    assert u.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
+
+
+def test_off_and_unwritable(device, disk, monkeypatch, tmp_path):
+    """UNBEND_NO_CACHE=1 writes nothing; a cache directory that cannot be made
+    leaves the engine as it would be without one."""
+    cal = suite_calibration("bench", SIZE)
+    monkeypatch.setenv("UNBEND_NO_CACHE", "1")
+    Undistorter(cal, channels=1, dtype=np.uint8, device=device)
+    assert _entries(disk) == []
+    monkeypatch.delenv("UNBEND_NO_CACHE")
+    _fresh(monkeypatch)
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv("UNBEND_CACHE_DIR", str(blocker / "cache"))
+    u = Undistorter(cal, channels=1, dtype=np.uint8, device=device)
+    assert u.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
+    assert blocker.read_text() == "not a directory"
+
+
+def test_the_entry_follows_what_the_choice_depends_on(device, disk, monkeypatch):
+    """Another frame size, framing or engine constant is another entry."""
+    cal = suite_calibration("bench", SIZE)
+    Undistorter(cal, channels=1, dtype=np.uint8, device=device)
+    Undistorter(cal, channels=3, dtype=np.uint8, device=device)       # the format: the same
+    assert len(_entries(disk)) == 1
+    Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=device)
+    assert len(_entries(disk)) == 2
+    _fresh(monkeypatch)
+    monkeypatch.setattr(engine_mod, "REFINE_TOLERANCE_PX", engine_mod.REFINE_TOLERANCE_PX * 0.5)
+    Undistorter(cal, channels=1, dtype=np.uint8, device=device)
+    assert len(_entries(disk)) == 3

@@ -98,7 +98,12 @@ def _damage(path, change):
                                 "gain": {"kind": "none"}}),
     lambda v: v.update(inverse={"centre": [0, 0], "radial": [1e400], "tangential": [],
                                 "gain": {"kind": "none"}}),
-], ids=["unknown-option", "option-text", "error", "fewer-steps", "steps-text", "nan", "inf"])
+    lambda v: v.update(maps_sha256="0" * 64),
+    lambda v: v.update(worst_pixel=[v["worst_pixel"][0] + 1, v["worst_pixel"][1]]),
+    lambda v: v.update(worst_pixel=[10 ** 6, 0]),
+    lambda v: v["mapping_error"].update(pixels=1.5),
+], ids=["unknown-option", "option-text", "error", "fewer-steps", "steps-text", "nan", "inf",
+        "maps", "worst-pixel", "worst-pixel-outside", "pixels-float"])
 def test_a_damaged_entry_is_chosen_afresh_and_replaced(device, disk, monkeypatch, change):
     cal = suite_calibration("wide", SIZE)
     first = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=device)

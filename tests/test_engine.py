@@ -1006,7 +1006,7 @@ def test_window_share_counts_the_groups_a_row_window_takes():
 def test_window_share_orders_the_pairs_taps(device):
     """One-channel engines keep the group pairs and order their taps by the share of
     interior groups that fit a row window, measured on their own maps: at least
-    PAIRS_MIN_WINDOW_SHARE (the bench lens framed `same`, every group), the windows
+    WINDOWS_FIRST_MIN_SHARE (the bench lens framed `same`, every group), the windows
     first and the gathered pairs where a pair misses them; fewer (the suite's wide
     lens framed to fit, the source sampled at a scale of about 2.4 at the centre:
     about 0.3 fit), the gathers (float32 grey: the pair loads) first.  The format
@@ -1023,7 +1023,7 @@ def test_window_share_orders_the_pairs_taps(device):
     cal = suite_calibration("wide", size)
     for dtype in (np.uint8, np.float32):
         fit = Undistorter(cal, channels=1, dtype=dtype, framing="fit", refine=1, device=device)
-        assert fit.window_share < engine_mod.PAIRS_MIN_WINDOW_SHARE
+        assert fit.window_share < engine_mod.WINDOWS_FIRST_MIN_SHARE
         assert {"group_pairs", "gather_pairs", "gather_first"} <= set(fit.features), dtype
         assert fit.window_share == engine_mod.window_share(*fit.maps()) == fit.info()["window_share"]
     late = Undistorter(cal, framing="fit", refine=1, device=device)
@@ -1164,7 +1164,7 @@ def test_gathers_match_the_per_lane_loads(device, monkeypatch, dtype, taps):
 def test_gathers_first_change_no_byte(device, monkeypatch, lens, framing, dtype, first):
     """x86 AVX2, one-channel (-DGATHER_FIRST, x86/rows.cl): the gathers (float32
     grey: the pair loads) tried before the row windows give the bytes of the windows
-    first.  The engine builds it where fewer than PAIRS_MIN_WINDOW_SHARE of the
+    first.  The engine builds it where fewer than WINDOWS_FIRST_MIN_SHARE of the
     interior groups fit a row window (framed to fit on the wide lens; framed `same`
     on the bench lens they all do)."""
     from unbend.workflows.bench_lenses import suite_calibration
@@ -1178,7 +1178,7 @@ def test_gathers_first_change_no_byte(device, monkeypatch, lens, framing, dtype,
         pytest.skip("the gathers and pair loads are for x86 AVX2 CPU devices")
     assert ("gather_first" in built.features) == first, (built.features, built.window_share)
     assert ("-DGATHER_FIRST=1" in built._image_options) == first
-    assert (built.window_share < engine_mod.PAIRS_MIN_WINDOW_SHARE) == (framing == "fit")
+    assert (built.window_share < engine_mod.WINDOWS_FIRST_MIN_SHARE) == (framing == "fit")
     if not first:
         return
     real = engine_mod.get_program

@@ -5,10 +5,12 @@ programs: seconds for a wide lens or a fisheye (more on a cold compiler cache),
 on every start of a process.  Its outcome -- the closed-form inverse taken, the
 Newton steps, the lattice layout's build options and the measured mapping
 error -- is a small JSON file here, one per device, calibration, frame size and
-framing.  The next process that builds the same engine reads it, builds the one
-program it names and measures that program's mapping error again: the entry is
-taken only where that measurement equals the stored one exactly and meets the
-tolerance, else the choice is made afresh and the entry replaced.
+framing.  The next process that builds the same engine reads it and builds the
+one program it names; the entry is taken only where that program's maps are those
+the stored error was measured on (their SHA-256) and its worst pixel lies as far
+from the exact float64 inverse as stored (OpenCV calibrations, whose reference
+needs no Newton inverse: the whole measure again), else the choice is made afresh
+and the entry replaced.
 
 Where: ``$UNBEND_CACHE_DIR``, else ``$XDG_CACHE_HOME/unbend``, else
 ``~/.cache/unbend`` (beside the OpenCL compilers' own caches,

@@ -358,6 +358,36 @@ def _same_measure(a: dict, b) -> bool:
     return True
 
 
+def _maps_digest(mx, my) -> str:
+    """SHA-256 of a pair of float32 maps (their shape and bytes)."""
+    import hashlib
+
+    h = hashlib.sha256(repr((mx.shape, str(mx.dtype))).encode())
+    h.update(np.ascontiguousarray(mx).tobytes())
+    h.update(np.ascontiguousarray(my).tobytes())
+    return h.hexdigest()
+
+
+def _checked_measure(err, refine: int) -> dict:
+    """A stored mapping-error measure, its fields checked (ValueError otherwise)."""
+    fields = {"rms_px": float, "max_px": float, "pixels": int, "stride": int, "refine": int,
+              "unconverged": int}
+    if not isinstance(err, dict) or set(err) != set(fields):
+        raise ValueError("a mapping error without its fields")
+    out = {}
+    for k, t in fields.items():
+        v = err[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (t is int and not isinstance(v, int)):
+            raise ValueError(f"mapping error {k}: {v!r}")
+        v = t(v)
+        if not (np.isfinite(v) and v >= 0):
+            raise ValueError(f"mapping error {k}: {v!r}")
+        out[k] = v
+    if out["refine"] != refine or out["pixels"] < 1 or out["stride"] < 1:
+        raise ValueError("a mapping error of another build")
+    return out
+
+
 def _known_auto_options() -> dict:
     """Every build option refine='auto' may choose, mapped to itself (the lattice
     layouts, the per-pixel fallbacks, the kink blocks): what the disk cache's
@@ -412,7 +442,7 @@ def _model_key(m) -> str:
 #: 1.12-1.20x), so frames below the share were built without pairs; with the gathered pairs
 #: they keep them: 1.08-1.38x the kernel without the pairs, framed to fit on the suite's
 #: wide and fisheye lenses and three real lenses (Zen 2, docs/performance-lenses.md).
-PAIRS_MIN_WINDOW_SHARE = 0.5
+WINDOWS_FIRST_MIN_SHARE = 0.5
 
 
 #: The row lattice's blocks (LATTICE_ROWS rows by the 64 columns of a work item) whose
@@ -839,7 +869,7 @@ class Undistorter:
         """The group pairs' and gathers' build options of a one-channel bilinear engine
         on the x86 add-ons, from the share of its interior groups that fit a row window
         (``window_share``, measured on the engine's own maps, ``maps()``).  At least
-        PAIRS_MIN_WINDOW_SHARE: none (the pairs with their windows first, the gathered
+        WINDOWS_FIRST_MIN_SHARE: none (the pairs with their windows first, the gathered
         pairs where a pair misses them).  Fewer: "-DGATHER_FIRST=1" (both groups'
         gathers, float32 grey's pair loads, before the windows' tests).  Where the maps
         program has no pairs (16-lane coordinates), uint16 grey takes the gathers first
@@ -859,7 +889,7 @@ class Undistorter:
             return ["-DGATHER_FIRST=1"] if self.dtype == np.uint16 else []
         # a build: under _fix_format's lock, or in the constructor
         self.window_share = window_share(*maps())
-        if self.window_share >= PAIRS_MIN_WINDOW_SHARE:
+        if self.window_share >= WINDOWS_FIRST_MIN_SHARE:
             return []
         # few groups fit: the pairs with the gathers (float32: the pair loads) tried
         # first (x86/rows.cl X86_GATHER_PAIR)
@@ -1044,13 +1074,58 @@ class Undistorter:
         inv = None
         if self.inverse is not None and self.inverse != self._start_inverse:
             inv = self.inverse.to_dict()
-        autocache.store(key, {"refine": int(self.refine), "options": list(self._extra_options),
-                              "inverse": inv, "mapping_error": self._mapping_error})
+        value = {"refine": int(self.refine), "options": list(self._extra_options),
+                 "inverse": inv, "mapping_error": self._mapping_error}
+        if self.opencv is None and self._mapping_error is not None:
+            # what a later process checks the entry by (_auto_from_disk): the maps'
+            # digest and the worst pixel's error, against the exact inverse there
+            try:
+                mx, my = self._run_maps(self._cl.Kernel(self._build(self.refine, image=False),
+                                                        "maps"))
+                value["maps_sha256"] = _maps_digest(mx, my)
+                value["worst_pixel"] = self._worst_pixel(mx, my)
+            except (OpenCLError, ValueError) as e:
+                log.debug("auto cache: not stored (%s)", e)
+                return
+        autocache.store(key, value)
+
+    def _worst_pixel(self, mx, my) -> list:
+        """``[x, y]`` of the output pixel with the largest error among the checked ones
+        (_measure's), pixel centres at integer coordinates."""
+        stride = _check_stride(self.size)
+        rx, ry, ok = _reference(self.forward, self.inverse, self.size, self.scale, stride)
+        with np.errstate(invalid="ignore", over="ignore"):
+            e = np.hypot(mx[::stride, ::stride].astype(np.float64) - rx,
+                         my[::stride, ::stride].astype(np.float64) - ry)
+        e = np.where(ok & np.isfinite(e), e, -1.0)
+        iy, ix = np.unravel_index(int(np.argmax(e)), e.shape)
+        if not abs(float(e[iy, ix]) - self._mapping_error["max_px"]) <= 1e-9:
+            raise ValueError("the worst pixel's error is not the measured one")
+        return [int(ix * stride), int(iy * stride)]
+
+    def _error_at(self, mx, my, x: int, y: int) -> float:
+        """The distance (px) of the maps' position at output pixel (x, y) from the exact
+        float64 inverse there (reference.invert, Newton from the plan's inverse)."""
+        w, h = self.size
+        if not (0 <= x < w and 0 <= y < h):
+            raise ValueError(f"pixel ({x}, {y}) outside the {w}x{h} frame")
+        c, s = self.forward.centre, self.scale
+        px = np.array([c[0] + (x - c[0]) / s])
+        py = np.array([c[1] + (y - c[1]) / s])
+        x0, y0 = self._start_inverse.apply(px, py)
+        ok0 = np.isfinite(x0) & np.isfinite(y0)
+        res = invert(self.forward, px, py, x0=np.where(ok0, x0, px), y0=np.where(ok0, y0, py))
+        if not bool(res.converged[0]):
+            raise ValueError(f"the exact inverse does not converge at ({x}, {y})")
+        return float(np.hypot(float(mx[y, x]) - res.x[0], float(my[y, x]) - res.y[0]))
 
     def _auto_from_disk(self) -> bool:
         """refine='auto''s choice from the disk cache (host.autocache), taken only
-        where the program it names, built and measured now, gives the stored
-        mapping error exactly; False (the state untouched): choose afresh."""
+        where the program it names, built now, computes the maps the stored error was
+        measured on (their SHA-256) and its worst pixel lies as far from the exact
+        float64 inverse as stored (within 1e-9 px; OpenCV calibrations: the whole
+        measure again, it needs no Newton inverse); False (the state untouched):
+        choose afresh."""
         if not autocache.enabled():
             return False
         key = self._disk_key_value = self._disk_key_or_none()
@@ -1093,14 +1168,27 @@ class Undistorter:
                     raise ValueError("no mapping error")
                 self._mapping_error = None
                 return True
-            if self.opencv is None:
-                # the reference as the choice measured it: Newton from the plan's inverse
-                _reference(self.forward, self._start_inverse, self.size, self.scale,
-                           _check_stride(self.size))
-            measured = self._measure(self._build(refine, image=False), refine)
-            if not _same_measure(measured, err):
-                raise ValueError(f"the program measures {measured.get('max_px')} px, the entry "
-                                 f"{err.get('max_px') if isinstance(err, dict) else err}")
+            if self.opencv is not None:
+                # OpenCV's model is its own closed form: measured again over the frame
+                measured = self._measure(self._build(refine, image=False), refine)
+                if not _same_measure(measured, err):
+                    raise ValueError(f"the program measures {measured.get('max_px')} px, the "
+                                     f"entry {err.get('max_px') if isinstance(err, dict) else err}")
+            else:
+                # the program's maps are those the stored error was measured on, and its
+                # worst pixel is as far from the exact inverse as stored
+                measured = _checked_measure(err, refine)
+                mx, my = self._run_maps(self._cl.Kernel(self._build(refine, image=False), "maps"))
+                if hit.get("maps_sha256") != _maps_digest(mx, my):
+                    raise ValueError("the program's maps are not those of the entry")
+                at = hit.get("worst_pixel")
+                if not (isinstance(at, list) and len(at) == 2
+                        and all(isinstance(v, int) and not isinstance(v, bool) for v in at)):
+                    raise ValueError("no worst pixel")
+                e = self._error_at(mx, my, at[0], at[1])
+                if not abs(e - measured["max_px"]) <= 1e-9:
+                    raise ValueError(f"the worst pixel is {e} px from the exact inverse, the "
+                                     f"entry {measured['max_px']}")
             self._mapping_error = measured
             if self.opencv is None:
                 _warn_missed((self.refine, measured))
@@ -1441,14 +1529,22 @@ class Undistorter:
             return []
         masks = [m for m in (1, 2, 3) if len(self._kink_rays(m)) == bin(m).count("1")]
         quad = any(o.startswith("-DLATTICE_QUAD") for o in opts)
+        points = int(macros.get("LATTICE_POINTS", 16))
         return [[f"-DKINK_RAYS={m}"] for m in masks
-                if self._kink_share(m, rows, quad) <= KINK_MAX_SHARE]
+                if self._kink_share(m, rows, quad, points) <= KINK_MAX_SHARE]
 
-    def _kink_share(self, mask: int, rows: int, quad: bool) -> float:
-        """The share of the row lattice's blocks (``rows`` rows by a 64-pixel work item)
-        that -DKINK_RAYS=``mask`` takes per pixel, from the float64 twin's rule
-        (reference.kink_blocks) at source positions of the closed form and two
-        Newton steps."""
+    def _kink_share(self, mask: int, rows: int, quad: bool, points: int = 16) -> float:
+        """The share of the row lattice's blocks (``rows`` rows by a 64-pixel work item,
+        ``points`` lattice points each) that -DKINK_RAYS=``mask`` takes per pixel, from
+        the float64 twin's rule (reference.kink_blocks) at source positions of the
+        closed form and two Newton steps; computed once per engine, inverse and layout."""
+        key = (mask, rows, quad, points, _model_key(self.inverse))
+        shares = self.__dict__.setdefault("_kink_shares", {})
+        if key not in shares:
+            shares[key] = self._kink_share_now(mask, rows, quad, points)
+        return shares[key]
+
+    def _kink_share_now(self, mask: int, rows: int, quad: bool, points: int) -> float:
         c, s = self.forward.centre, self.scale
 
         def source_at(qx, qy):
@@ -1457,7 +1553,7 @@ class Undistorter:
             return refine_newton(self.forward, px, py, x, y, 2)
         with np.errstate(all="ignore"):
             return float(kink_blocks(source_at, self.size, self._kink_rays(mask), rows,
-                                     self.pixels_per_item, quad=quad).mean())
+                                     self.pixels_per_item, points=points, quad=quad).mean())
 
     def _kink_rays(self, mask: int = 3) -> list:
         """The rays along which the kernel's positions bend, as the float64 twin's

@@ -346,7 +346,7 @@ INLINE int x86_taps_c1(__global const pix_t *restrict src, const int W, const in
      * shuffles and two ORs a row); uint8 grey framed to fit 1.10x (the wide lens,
      * window share 0.31), 1.05x (Kannala-Brandt, 0.13), 0.99x (a 122-degree lens at
      * 640x480, 0.12), framed `same` (shares 0.92-1.0) 0.98-1.02x.  The engine builds it
-     * for uint8 and uint16 grey below PAIRS_MIN_WINDOW_SHARE (where x86_pair takes it
+     * for uint8 and uint16 grey below WINDOWS_FIRST_MIN_SHARE (where x86_pair takes it
      * too: X86_GATHER_PAIR), and for uint16 grey without the group pairs.  float32
      * grey: its pair loads (x86_pairload_taps_c1) the same way. */
 #ifdef X86_GATHER_TAPS

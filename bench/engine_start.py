@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -90,13 +89,17 @@ def main(argv=None):
             rows.append(row)
             print(f"{row['lens']} {sz[0]}x{sz[1]} {framing}: {row['no_entry_s']:.2f} s without the "
                   f"entry, {row['entry_s']:.2f} s with it ({row['speedup']:.1f}x)", flush=True)
-    env = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-           "device": info["device"]}
+    from unbend.host.context import get_queue
+    from unbend.workflows.bench import environment
+
+    env = environment(get_queue(None).device)
     if a.json:
         Path(a.json).write_text(json.dumps({"environment": env, "rows": rows}, indent=1) + "\n")
     if a.markdown:
         lines = ["# Engine start-up with and without the stored refine='auto' choice", "",
-                 f"Device {env['device']}, {env['cpus']} CPUs. Each figure is the median over "
+                 f"{env['cpu_model']}, nproc {env['nproc']}; {env['device']} ({env['platform']}, "
+                 f"driver {env['driver_version']}), PoCL target {env.get('pocl_target')}; "
+                 f"{env['date']}. Each figure is the median over "
                  f"{a.rounds} rounds of the time `Undistorter(cal, channels=1, dtype=uint8, "
                  "framing=...)` took in a fresh process, the OpenCL compilers' caches warm; the "
                  "speed-up is the median of the rounds' ratios.", "",

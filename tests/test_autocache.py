@@ -82,10 +82,18 @@ def test_a_later_engine_takes_the_stored_choice(device, disk, monkeypatch, lens,
     assert _entries(disk) == files
 
 
-def _damage(path, change):
-    doc = json.loads(path.read_text())
-    change(doc["value"])
-    path.write_text(json.dumps(doc))
+@pytest.fixture(scope="module")
+def good_entry(tmp_path_factory, device):
+    """(engine, path, text): the wide lens framed to fit chosen once, its entry's file."""
+    d = tmp_path_factory.mktemp("good") / "cache"
+    with pytest.MonkeyPatch.context() as m:
+        m.delenv("UNBEND_NO_CACHE", raising=False)
+        m.setenv("UNBEND_CACHE_DIR", str(d))
+        m.setattr(engine_mod, "_auto_cache", {})
+        u = Undistorter(suite_calibration("wide", SIZE), channels=1, dtype=np.uint8,
+                        framing="fit", device=device)
+    (path,) = _entries(d)
+    return u, path, path.read_text()
 
 
 @pytest.mark.parametrize("change", [
@@ -104,19 +112,23 @@ def _damage(path, change):
     lambda v: v["mapping_error"].update(pixels=1.5),
 ], ids=["unknown-option", "option-text", "error", "fewer-steps", "steps-text", "nan", "inf",
         "maps", "worst-pixel", "worst-pixel-outside", "pixels-float"])
-def test_a_damaged_entry_is_chosen_afresh_and_replaced(device, disk, monkeypatch, change):
-    cal = suite_calibration("wide", SIZE)
-    first = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=device)
-    (path,) = _entries(disk)
-    good = json.loads(path.read_text())
-    _damage(path, change)
-    _fresh(monkeypatch)
+def test_a_damaged_entry_is_chosen_afresh_and_replaced(device, disk, monkeypatch, good_entry,
+                                                       change):
+    """Each damage makes the engine choose afresh (the same choice, within the
+    tolerance) and replace the entry with a good one."""
+    first, good_path, good = good_entry
+    path = disk / good_path.name
+    disk.mkdir(parents=True, exist_ok=True)
+    doc = json.loads(good)
+    change(doc["value"])
+    path.write_text(json.dumps(doc))
     calls = _spy(monkeypatch)
-    again = Undistorter(cal, channels=1, dtype=np.uint8, framing="fit", device=device)
+    again = Undistorter(suite_calibration("wide", SIZE), channels=1, dtype=np.uint8,
+                        framing="fit", device=device)
     assert "refine" in calls                      # chosen afresh
     assert again.refine == first.refine and again._extra_options == first._extra_options
     assert again.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
-    assert json.loads(path.read_text())["value"]["options"] == good["value"]["options"]
+    assert json.loads(path.read_text())["value"] == json.loads(good)["value"]
 
 
 @pytest.mark.parametrize("text", ["", "{", "[]", '{"format": "unbend-auto-choice/1"}', "\x00\xff"])

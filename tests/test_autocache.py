@@ -173,3 +173,26 @@ def test_the_entry_follows_what_the_choice_depends_on(device, disk, monkeypatch)
     monkeypatch.setattr(engine_mod, "REFINE_TOLERANCE_PX", engine_mod.REFINE_TOLERANCE_PX * 0.5)
     Undistorter(cal, channels=1, dtype=np.uint8, device=device)
     assert len(_entries(disk)) == 3
+
+
+def test_the_oldest_entries_go_past_the_limit(tmp_path, monkeypatch):
+    """Past MAX_ENTRIES a write removes the oldest entries down to KEEP_ENTRIES, and
+    nothing else in the directory; a file larger than an entry is not read."""
+    import os
+
+    monkeypatch.delenv("UNBEND_NO_CACHE", raising=False)
+    monkeypatch.setenv("UNBEND_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(autocache, "MAX_ENTRIES", 6)
+    monkeypatch.setattr(autocache, "KEEP_ENTRIES", 4)
+    (tmp_path / "other.txt").write_text("kept")
+    for i in range(6):
+        autocache.store({"n": i}, {"v": i})
+        os.utime(autocache.entry_path({"n": i}), (1000 + i, 1000 + i))
+    assert len(list(tmp_path.glob("auto-*.json"))) == 6
+    autocache.store({"n": 6}, {"v": 6})
+    left = {p.name for p in tmp_path.glob("auto-*.json")}
+    assert left == {autocache.entry_path({"n": i}).name for i in (3, 4, 5, 6)}
+    assert (tmp_path / "other.txt").read_text() == "kept"
+    assert autocache.load({"n": 6}) == {"v": 6} and autocache.load({"n": 0}) is None
+    monkeypatch.setattr(autocache, "MAX_ENTRY_BYTES", 10)
+    assert autocache.load({"n": 6}) is None

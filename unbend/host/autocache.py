@@ -39,6 +39,12 @@ log = logging.getLogger("unbend.cache")
 
 #: the version of an entry's layout (a new layout ignores older entries)
 ENTRY_FORMAT = "unbend-auto-choice/1"
+#: at most this many entries are kept: past it, a write removes the oldest (by their
+#: modification time) down to KEEP_ENTRIES
+MAX_ENTRIES = 512
+KEEP_ENTRIES = 384
+#: an entry is a few kB; a larger file is not one
+MAX_ENTRY_BYTES = 1 << 20
 
 _lock = threading.Lock()
 _digest: list = []
@@ -105,6 +111,8 @@ def load(key: dict):
         return None
     path = entry_path(key)
     try:
+        if path.stat().st_size > MAX_ENTRY_BYTES:
+            raise ValueError("larger than an entry")
         with open(path, encoding="utf-8") as f:
             doc = json.load(f)
     except FileNotFoundError:
@@ -133,3 +141,22 @@ def store(key: dict, value: dict) -> None:
         atomic_write_text(path, text + "\n")
     except (OSError, ValueError, TypeError) as e:
         log.debug("auto cache: %s: not written (%s)", path, e)
+        return
+    _prune(path.parent)
+
+
+def _prune(directory: Path) -> None:
+    """Past MAX_ENTRIES entries, remove the oldest down to KEEP_ENTRIES (only this
+    module's ``auto-*.json`` files; another process may remove them first)."""
+    try:
+        names = [p for p in directory.glob("auto-*.json") if p.is_file()]
+        if len(names) <= MAX_ENTRIES:
+            return
+        aged = sorted(names, key=lambda p: p.stat().st_mtime)
+    except OSError:
+        return
+    for p in aged[: len(aged) - KEEP_ENTRIES]:
+        try:
+            p.unlink()
+        except OSError:
+            pass

@@ -92,7 +92,11 @@ def main(argv=None):
     from unbend.host.context import get_queue
     from unbend.workflows.bench import environment
 
-    env = environment(get_queue(None).device)
+    from unbend.workflows.bench_lenses import _pocl_target
+
+    dev = get_queue(None).device
+    env = environment(dev)
+    env["pocl_target"] = _pocl_target(dev)
     if a.json:
         Path(a.json).write_text(json.dumps({"environment": env, "rows": rows}, indent=1) + "\n")
     if a.markdown:

@@ -196,3 +196,25 @@ def test_the_oldest_entries_go_past_the_limit(tmp_path, monkeypatch):
     assert autocache.load({"n": 6}) == {"v": 6} and autocache.load({"n": 0}) is None
     monkeypatch.setattr(autocache, "MAX_ENTRY_BYTES", 10)
     assert autocache.load({"n": 6}) is None
+
+
+def test_no_home_directory_turns_it_off(device, monkeypatch, capsys):
+    """Without UNBEND_CACHE_DIR, XDG_CACHE_HOME or a home directory the cache is off:
+    the engine is built as without it, and `unbend info` says so."""
+    from pathlib import Path
+
+    from unbend.cli.main import main
+
+    monkeypatch.delenv("UNBEND_NO_CACHE", raising=False)
+    monkeypatch.delenv("UNBEND_CACHE_DIR", raising=False)
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+
+    def no_home():
+        raise RuntimeError("Could not determine home directory.")
+    monkeypatch.setattr(Path, "home", staticmethod(no_home))
+    assert autocache.cache_dir() is None and not autocache.enabled()
+    _fresh(monkeypatch)
+    u = Undistorter(suite_calibration("bench", SIZE), channels=1, dtype=np.uint8, device=device)
+    assert u.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
+    assert main(["info", "--no-kernels"]) == 0
+    assert "not cached (no home directory" in capsys.readouterr().out

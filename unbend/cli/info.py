@@ -30,13 +30,17 @@ def run(args) -> int:
                     d["kernel"] = {"error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}
     from ..host import autocache
 
-    cache = {"dir": str(autocache.cache_dir()), "enabled": autocache.enabled()}
+    where = autocache.cache_dir()
+    cache = {"dir": None if where is None else str(where), "enabled": autocache.enabled()}
     if args.json:
         print_json({"unbend": __version__, "devices": devices, "auto_cache": cache})
         return 0
     print(f"unbend {__version__}")
-    print(f"  refine='auto' choices cached in {cache['dir']}"
-          + ("" if cache["enabled"] else " (off: UNBEND_NO_CACHE)"))
+    if cache["dir"] is None:
+        print("  refine='auto' choices: not cached (no home directory; set UNBEND_CACHE_DIR)")
+    else:
+        print(f"  refine='auto' choices cached in {cache['dir']}"
+              + ("" if cache["enabled"] else " (off: UNBEND_NO_CACHE)"))
     for d in devices:
         if not d.get("device"):   # a platform that lists no usable device
             print(f"  [{d['index']}] {d['platform']}: {d.get('error') or 'no usable device'} "

@@ -51,17 +51,23 @@ _digest: list = []
 
 
 def enabled() -> bool:
-    """Whether the cache is used: not with ``UNBEND_NO_CACHE`` set (and not ``0``)."""
-    return os.environ.get("UNBEND_NO_CACHE", "") in ("", "0")
+    """Whether the cache is used: not with ``UNBEND_NO_CACHE`` set (and not ``0``),
+    nor without a directory to keep it in."""
+    return os.environ.get("UNBEND_NO_CACHE", "") in ("", "0") and cache_dir() is not None
 
 
-def cache_dir() -> Path:
-    """The directory of the entries (it need not exist yet)."""
-    d = os.environ.get("UNBEND_CACHE_DIR", "").strip()
-    if d:
-        return Path(d).expanduser()
-    xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
-    root = Path(xdg).expanduser() if xdg else Path.home() / ".cache"
+def cache_dir() -> Path | None:
+    """The directory of the entries (it need not exist yet); None where there is
+    none to name (no ``UNBEND_CACHE_DIR`` or ``XDG_CACHE_HOME``, and no home
+    directory): the cache is then off."""
+    try:
+        d = os.environ.get("UNBEND_CACHE_DIR", "").strip()
+        if d:
+            return Path(d).expanduser()
+        xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
+        root = Path(xdg).expanduser() if xdg else Path.home() / ".cache"
+    except (RuntimeError, KeyError, OSError):      # no home directory to expand
+        return None
     return root / "unbend"
 
 
@@ -99,9 +105,13 @@ def _canonical(key: dict) -> str:
 
 
 def entry_path(key: dict) -> Path:
-    """The file of the entry for ``key`` (a JSON-able dict)."""
+    """The file of the entry for ``key`` (a JSON-able dict); the cache must have a
+    directory (:func:`enabled`)."""
     name = hashlib.sha256(_canonical(key).encode()).hexdigest()[:40]
-    return cache_dir() / f"auto-{name}.json"
+    d = cache_dir()
+    if d is None:
+        raise ValueError("no directory for the cache")
+    return d / f"auto-{name}.json"
 
 
 def load(key: dict):

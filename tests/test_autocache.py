@@ -218,3 +218,16 @@ def test_no_home_directory_turns_it_off(device, monkeypatch, capsys):
     assert u.mapping_error["max_px"] <= engine_mod.REFINE_TOLERANCE_PX
     assert main(["info", "--no-kernels"]) == 0
     assert "not cached (no home directory" in capsys.readouterr().out
+
+
+def test_an_engine_chosen_in_this_process_writes_nothing_again(device, disk, monkeypatch):
+    """A second engine of the same choice in one process (another format) takes the
+    choice from memory and leaves the entry as the first wrote it."""
+    cal = suite_calibration("bench", SIZE)
+    Undistorter(cal, channels=1, dtype=np.uint8, device=device)
+    (path,) = _entries(disk)
+    stamp = path.stat().st_mtime_ns
+    stores = []
+    monkeypatch.setattr(autocache, "store", lambda *a, **k: stores.append(a))
+    Undistorter(cal, channels=3, dtype=np.uint8, device=device)
+    assert stores == [] and path.stat().st_mtime_ns == stamp

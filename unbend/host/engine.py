@@ -1133,7 +1133,8 @@ class Undistorter:
             return False
         with _auto_lock:
             mem = self._auto_key() if self.opencv is None else self._direct_key()
-            if mem in _auto_cache:      # chosen in this process already: no disk
+            if mem in _auto_cache:      # chosen (and stored) in this process already
+                self._disk_key_value = None
                 return False
         hit = autocache.load(key)
         if hit is None:

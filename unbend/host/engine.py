@@ -535,6 +535,15 @@ def _reference_opencv(model, size, stride: int):
     return hit
 
 
+def _exact_inverse(forward, inverse, px, py):
+    """``(x, y, converged)``: reference.invert of the undistorted positions (px, py),
+    Newton started from the closed-form ``inverse`` where it has a value."""
+    x0, y0 = inverse.apply(px, py)
+    ok0 = np.isfinite(x0) & np.isfinite(y0)
+    res = invert(forward, px, py, x0=np.where(ok0, x0, px), y0=np.where(ok0, y0, py))
+    return res.x, res.y, res.converged
+
+
 def _reference(forward: BrownModel, inverse: BrownModel, size, scale: float, stride: int):
     """Exact float64 (Newton, ``reference.invert``) source positions on the
     strided output frame.  Newton starts from the float64 closed-form
@@ -551,11 +560,7 @@ def _reference(forward: BrownModel, inverse: BrownModel, size, scale: float, str
     if hit is not None:
         return hit
     px, py = output_positions(size, forward.centre, scale)
-    px, py = px[::stride, ::stride], py[::stride, ::stride]
-    x0, y0 = inverse.apply(px, py)
-    ok0 = np.isfinite(x0) & np.isfinite(y0)
-    res = invert(forward, px, py, x0=np.where(ok0, x0, px), y0=np.where(ok0, y0, py))
-    hit = (res.x, res.y, res.converged)
+    hit = _exact_inverse(forward, inverse, px[::stride, ::stride], py[::stride, ::stride])
     with _auto_lock:
         if len(_ref_cache) > 8:
             _ref_cache.clear()
@@ -822,12 +827,18 @@ class Undistorter:
         #: the closed-form inverse the plan started from (refine='auto' may take a
         #: higher-order one)
         self._start_inverse = self.inverse
+        #: the disk cache's key of this engine's refine='auto' choice (_auto_from_disk);
+        #: None: nothing to store
+        self._disk_key_value = None
+        #: _kink_share's results, per mask, layout and inverse
+        self._kink_shares: dict = {}
         if self.opencv is not None:
             self.refine = 0
             if plan.refine == "auto" and not self._auto_from_disk():
                 self._mapping_error = self._auto_direct_lattice()
                 self._auto_to_disk()
         elif plan.refine == "auto":
+            self.refine = 0
             if not self._auto_from_disk():
                 higher = bool(HIGHER_INVERSE) and plan.model_kind in HIGHER_INVERSE_KINDS
                 self.refine, self._mapping_error = self._auto_refine(warn=not higher)
@@ -1068,7 +1079,7 @@ class Undistorter:
 
     def _auto_to_disk(self) -> None:
         """Store refine='auto''s choice just made (host.autocache)."""
-        key = getattr(self, "_disk_key_value", None)
+        key = self._disk_key_value
         if key is None or not autocache.enabled():
             return
         inv = None
@@ -1092,11 +1103,7 @@ class Undistorter:
     def _worst_pixel(self, mx, my) -> list:
         """``[x, y]`` of the output pixel with the largest error among the checked ones
         (_measure's), pixel centres at integer coordinates."""
-        stride = _check_stride(self.size)
-        rx, ry, ok = _reference(self.forward, self.inverse, self.size, self.scale, stride)
-        with np.errstate(invalid="ignore", over="ignore"):
-            e = np.hypot(mx[::stride, ::stride].astype(np.float64) - rx,
-                         my[::stride, ::stride].astype(np.float64) - ry)
+        e, ok, stride = self._checked_errors(mx, my)
         e = np.where(ok & np.isfinite(e), e, -1.0)
         iy, ix = np.unravel_index(int(np.argmax(e)), e.shape)
         if not abs(float(e[iy, ix]) - self._mapping_error["max_px"]) <= 1e-9:
@@ -1110,14 +1117,12 @@ class Undistorter:
         if not (0 <= x < w and 0 <= y < h):
             raise ValueError(f"pixel ({x}, {y}) outside the {w}x{h} frame")
         c, s = self.forward.centre, self.scale
-        px = np.array([c[0] + (x - c[0]) / s])
-        py = np.array([c[1] + (y - c[1]) / s])
-        x0, y0 = self._start_inverse.apply(px, py)
-        ok0 = np.isfinite(x0) & np.isfinite(y0)
-        res = invert(self.forward, px, py, x0=np.where(ok0, x0, px), y0=np.where(ok0, y0, py))
-        if not bool(res.converged[0]):
+        rx, ry, ok = _exact_inverse(self.forward, self._start_inverse,
+                                    np.array([c[0] + (x - c[0]) / s]),
+                                    np.array([c[1] + (y - c[1]) / s]))
+        if not bool(ok[0]):
             raise ValueError(f"the exact inverse does not converge at ({x}, {y})")
-        return float(np.hypot(float(mx[y, x]) - res.x[0], float(my[y, x]) - res.y[0]))
+        return float(np.hypot(float(mx[y, x]) - rx[0], float(my[y, x]) - ry[0]))
 
     def _auto_from_disk(self) -> bool:
         """refine='auto''s choice from the disk cache (host.autocache), taken only
@@ -1128,19 +1133,18 @@ class Undistorter:
         choose afresh."""
         if not autocache.enabled():
             return False
-        key = self._disk_key_value = self._disk_key_or_none()
-        if key is None:
-            return False
         with _auto_lock:
             mem = self._auto_key() if self.opencv is None else self._direct_key()
             if mem in _auto_cache:      # chosen (and stored) in this process already
-                self._disk_key_value = None
                 return False
+        key = self._disk_key_value = self._disk_key_or_none()
+        if key is None:
+            return False
         hit = autocache.load(key)
         if hit is None:
             return False
         where = str(autocache.entry_path(key))
-        saved = (self.plan, self.inverse, list(self._extra_options), getattr(self, "refine", 0),
+        saved = (self.plan, self.inverse, list(self._extra_options), self.refine,
                  self._mapping_error)
         try:
             refine, options, inv, err = (hit.get("refine"), hit.get("options"), hit.get("inverse"),
@@ -1540,10 +1544,9 @@ class Undistorter:
         the float64 twin's rule (reference.kink_blocks) at source positions of the
         closed form and two Newton steps; computed once per engine, inverse and layout."""
         key = (mask, rows, quad, points, _model_key(self.inverse))
-        shares = self.__dict__.setdefault("_kink_shares", {})
-        if key not in shares:
-            shares[key] = self._kink_share_now(mask, rows, quad, points)
-        return shares[key]
+        if key not in self._kink_shares:
+            self._kink_shares[key] = self._kink_share_now(mask, rows, quad, points)
+        return self._kink_shares[key]
 
     def _kink_share_now(self, mask: int, rows: int, quad: bool, points: int) -> float:
         c, s = self.forward.centre, self.scale
@@ -1640,18 +1643,24 @@ class Undistorter:
             return None
         return float(np.where(np.isfinite(e), e, np.inf).max())
 
-    def _measure(self, program, refine: int) -> dict:
-        """Kernel source positions of ``program`` vs the exact float64 inverse."""
+    def _checked_errors(self, mx, my):
+        """``(e, ok, stride)``: the distance (px) of maps' positions from the exact
+        float64 inverse on the check pixels (every ``stride``-th row and column), and
+        where that inverse exists."""
         stride = _check_stride(self.size)
         if self.opencv is not None:
             rx, ry, ok = _reference_opencv(self.opencv, self.size, stride)
         else:
             rx, ry, ok = _reference(self.forward, self.inverse, self.size, self.scale, stride)
-        mx, my = self._run_maps(self._cl.Kernel(program, "maps"))
         with np.errstate(invalid="ignore", over="ignore"):   # non-finite maps: an infinite error
-            mx = mx[::stride, ::stride].astype(np.float64)
-            my = my[::stride, ::stride].astype(np.float64)
-            e = np.hypot(mx - rx, my - ry)[ok]
+            e = np.hypot(mx[::stride, ::stride].astype(np.float64) - rx,
+                         my[::stride, ::stride].astype(np.float64) - ry)
+        return e, ok, stride
+
+    def _measure(self, program, refine: int) -> dict:
+        """Kernel source positions of ``program`` vs the exact float64 inverse."""
+        e, ok, stride = self._checked_errors(*self._run_maps(self._cl.Kernel(program, "maps")))
+        e = e[ok]
         if e.size == 0:
             raise CalibrationError("the forward model cannot be inverted anywhere on the output frame")
         return {"rms_px": float(np.sqrt(np.mean(e * e))), "max_px": float(e.max()),
